@@ -11,6 +11,13 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    # One intra-op thread per test process: `pytest -n 2` already runs two processes on the two cores, and tiny sparse
+    # matmuls get slower, not faster, with a second thread on a busy core. Tests of 2-thread behaviour set it
+    # themselves.
+    torch.set_num_threads(1)
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     if torch.cuda.is_available():
         return
@@ -35,3 +42,75 @@ def kitti_real(shared_data: Path) -> Path:
     if not p.is_file():
         pytest.skip(f"real KITTI frame not found at {p}")
     return p
+
+
+def synthetic_scene(seed: int = 0, num_cars: int = 6) -> tuple[torch.Tensor, torch.Tensor]:
+    """A small deterministic LiDAR-like scene: a ground grid at z = -1.73 m and cars sampled on their surfaces.
+
+    Returns ``(points (N, 4) float32, boxes (num_cars, 7))`` in the LiDAR frame, inside the KITTI detection range.
+    """
+    g = torch.Generator().manual_seed(seed)
+    gx, gy = torch.meshgrid(torch.linspace(1, 69, 140), torch.linspace(-38, 38, 150), indexing="ij")
+    ground = torch.stack([gx.reshape(-1), gy.reshape(-1), torch.full((gx.numel(),), -1.73)], dim=1)
+    ground[:, :2] += torch.rand(ground.shape[0], 2, generator=g) * 0.3
+    boxes = torch.zeros(num_cars, 7)
+    boxes[:, 0] = torch.linspace(8, 60, num_cars)
+    boxes[:, 1] = (torch.rand(num_cars, generator=g) - 0.5) * 30
+    boxes[:, 3:6] = torch.tensor([3.9, 1.6, 1.56])
+    boxes[:, 2] = -1.73 + 0.78
+    boxes[:, 6] = (torch.rand(num_cars, generator=g) - 0.5) * 3
+    per = 400
+    u = torch.rand(num_cars, per, 3, generator=g) - 0.5
+    face = torch.randint(0, 3, (num_cars, per), generator=g)
+    sign = torch.where(torch.rand(num_cars, per, generator=g) < 0.5, -0.5, 0.5)
+    u.scatter_(2, face[..., None], sign[..., None])  # on a face of the unit cube
+    local = u * boxes[:, None, 3:6]
+    c, s = torch.cos(boxes[:, 6])[:, None], torch.sin(boxes[:, 6])[:, None]
+    x = c * local[..., 0] - s * local[..., 1] + boxes[:, None, 0]
+    y = s * local[..., 0] + c * local[..., 1] + boxes[:, None, 1]
+    z = local[..., 2] + boxes[:, None, 2]
+    cars = torch.stack([x, y, z], dim=-1).reshape(-1, 3)
+    xyz = torch.cat([ground, cars])
+    inten = torch.rand(xyz.shape[0], 1, generator=g)
+    return torch.cat([xyz, inten], dim=1).float(), boxes
+
+
+@pytest.fixture(scope="session")
+def scene() -> tuple[torch.Tensor, torch.Tensor]:
+    """The default synthetic scene."""
+    return synthetic_scene()
+
+
+def tiny_config(**head_changes: object):
+    """A small, fast detector with every stage of POP-RCNN-V (range 32 x 32 m, coarse voxels, narrow layers)."""
+    from dataclasses import replace
+
+    from detector.config import (
+        BevConfig,
+        NmsConfig,
+        PoolLevelConfig,
+        RoiPoolConfig,
+        VoxelConfig,
+        preset,
+    )
+
+    cfg = preset("pop_rcnn_v_lite")
+    levels = (
+        PoolLevelConfig("x_conv2", 4, 0.8, nsample=8, query_range=2, mlp=(8, 8)),
+        PoolLevelConfig("x_conv3", 3, 1.2, nsample=8, query_range=2, mlp=(8, 8)),
+        PoolLevelConfig("x_conv4", 2, 2.4, nsample=8, query_range=2, mlp=(8, 8)),
+        PoolLevelConfig("bev", 2, mlp=(8,)),
+    )
+    return replace(
+        cfg,
+        name="tiny",
+        voxel=VoxelConfig((0.0, -16.0, -3.0, 32.0, 16.0, 1.0), (0.1, 0.1, 0.1), 5, 8000, 8000),
+        backbone=replace(cfg.backbone, channels=(4, 8, 16, 16), out_channels=16),
+        bev=BevConfig(layer_nums=(1, 1), num_filters=(16, 32), num_upsample_filters=(16, 16)),
+        rpn=replace(cfg.rpn, nms_train=NmsConfig(512, 32, 0.8), nms_test=NmsConfig(512, 16, 0.7)),
+        pool=RoiPoolConfig(levels=levels),
+        fuse=replace(cfg.fuse, depth=3, internal_channels=16, out_channels=8),
+        head=replace(
+            cfg.head, shared_fc=(32, 32), cls_fc=(32,), reg_fc=(32,), rois_per_image=16, dropout=0.0, **head_changes
+        ),
+    )

@@ -1,0 +1,244 @@
+"""Voxel query: the neighbour search of Voxel-RCNN's voxel RoI pooling and of POP-Pool's sparse levels.
+
+POP-RCNN paper §3.2.1 (POP-Pool: each level of grid points aggregates one feature source with the function
+S(F^l, P^l_key, G^l), eq. 4); for the voxel sources of POP-RCNN-V, S is Voxel-RCNN's voxel query + max-pool
+(``../shared/reference/DETECTOR.md`` §1.10). Semantics are those of OpenPCDet's ``voxel_query_wrapper``
+(``pcdet/ops/pointnet2/pointnet2_stack/src/voxel_query_gpu.cu``, DETECTOR.md §1.11):
+
+* for a query with voxel coordinates ``(b, z, y, x)`` at the source's stride, visit the cells
+  ``dz ∈ [−zr, zr]``, ``dy ∈ [−yr, yr]``, ``dx ∈ [−xr, xr]`` in loop order z, y, x (x fastest), skipping cells
+  outside the grid and empty cells;
+* keep a voxel when the squared distance from its centre to the query point is ``≤ radius²`` (float32 in OpenPCDet);
+* take the **first** ``nsample`` hits in that window order; unused slots repeat the first hit;
+* no hit → the query is an *empty ball*: ``empty`` is True and its indices are 0.
+
+Returned indices are **rows of the voxel arrays** (batch-global, as the CUDA kernel writes them; OpenPCDet then
+subtracts per-sample offsets for its grouping op, which :func:`gather_neighbors` does not need).
+
+Implementation: a dense int32 index volume ``[B, D, H, W]`` (−1 = empty, as OpenPCDet's ``generate_voxel2pinds``) or,
+for very large grids, a sorted-key table with ``searchsorted``; the window is evaluated for a chunk of queries at
+once, only occupied cells get a distance, and the first ``nsample`` hits per query are picked by a rank within
+the (query-major, window-ordered) hit list. With ``voxel_size_xyz`` given, window cells that cannot contain a
+voxel centre within the radius are pruned beforehand (281 of 729 cells at x_conv2 with radius 0.4 m; the
+prototype of DETECTOR.md §4.4 kept 369), which leaves the result bit-identical provided every query lies inside its
+coordinates' cell (up to float rounding) and ``voxel_xyz`` are the cell centres — true for grid points whose
+coordinates come from :func:`voxel_coords_of_points` and centres ``(idx + 0.5)·voxel·stride + range_min``.
+
+Measured (``benchmarks/bench_sparse_conv.py``, real KITTI frame, 128 RoIs × 6³ = 27,648 queries, nsample 16,
+range 4, 1 thread): 0.19–0.27 s per level with pruning, 0.40–0.54 s without (DETECTOR.md §4.4: 0.67–0.79 s).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+
+__all__ = ["NeighborIndex", "gather_neighbors", "query_window", "voxel_coords_of_points", "voxel_query"]
+
+
+@dataclass(frozen=True, slots=True)
+class NeighborIndex:
+    """Result of a neighbour query (voxel query or ball query) for M queries."""
+
+    idx: torch.Tensor
+    """(M, nsample) int64 rows of the searched set (voxels / points); 0 for empty queries."""
+    empty: torch.Tensor
+    """(M,) bool, True where the query found no neighbour (OpenPCDet's ``empty_ball_mask``)."""
+
+
+def first_hits(
+    rows: torch.Tensor, values: torch.Tensor, num_rows: int, nsample: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """First ``nsample`` values per row from a hit list sorted by row (and by priority within a row).
+
+    Args:
+        rows: (H,) int64 query row of each hit, non-decreasing.
+        values: (H,) int64 neighbour index of each hit.
+        num_rows: M.
+        nsample: slots per query.
+
+    Returns:
+        ``(idx (M, nsample), empty (M,))`` with unused slots repeating the first hit and empty rows 0.
+    """
+    device = values.device
+    counts = torch.bincount(rows, minlength=num_rows)
+    start = torch.cumsum(counts, 0) - counts
+    rank = torch.arange(rows.shape[0], device=device) - start.index_select(0, rows)
+    keep = rank < nsample
+    idx = torch.zeros(num_rows * nsample, dtype=torch.long, device=device)
+    idx[rows[keep] * nsample + rank[keep]] = values[keep]
+    idx = idx.view(num_rows, nsample)
+    slot = torch.arange(nsample, device=device)
+    idx = torch.where(slot.unsqueeze(0) < counts.unsqueeze(1), idx, idx[:, :1])
+    return idx, counts == 0
+
+
+def query_window(
+    query_range: int | Sequence[int],
+    radius: float | None = None,
+    voxel_size_xyz: Sequence[float] | None = None,
+    device: torch.device | str | None = None,
+) -> torch.Tensor:
+    """Window cell offsets ``(dz, dy, dx)`` in visiting order (z slowest, x fastest), optionally pruned.
+
+    Args:
+        query_range: half-widths ``(zr, yr, xr)`` in cells (an int for all three).
+        radius: query radius in metres (needed for pruning).
+        voxel_size_xyz: voxel edge lengths ``(x, y, z)`` in metres at the source's stride; with ``radius``, drop
+            offsets whose nearest possible centre distance ``‖max(0, |d| − 0.51)·v‖`` exceeds the radius (a query
+            inside its cell is at least ``|d| − ½`` cells from the centre of the cell ``d`` away; the extra 0.01
+            cell absorbs float rounding of the query's cell).
+        device: device of the result.
+
+    Returns:
+        (W, 3) int64 offsets.
+    """
+    zr, yr, xr = (query_range,) * 3 if isinstance(query_range, int) else tuple(int(r) for r in query_range)
+    axes = [torch.arange(-r, r + 1, device=device) for r in (zr, yr, xr)]
+    offs = torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, 3)
+    if radius is not None and voxel_size_xyz is not None:
+        vx, vy, vz = (float(v) for v in voxel_size_xyz)
+        v = torch.tensor([vz, vy, vx], dtype=torch.float64, device=device)
+        gap = ((offs.abs().double() - 0.51).clamp(min=0) * v).square().sum(dim=1)
+        offs = offs[gap <= float(radius) ** 2]
+    return offs
+
+
+def voxel_coords_of_points(
+    xyz: torch.Tensor, point_cloud_range_min: Sequence[float], voxel_size_xyz: Sequence[float], stride: int = 1
+) -> torch.Tensor:
+    """Voxel coordinates ``(z, y, x)`` of points at a stride, as Voxel-RCNN computes its grid-point coords.
+
+    ``⌊(p − range_min) / voxel_size⌋ // stride`` per axis (DETECTOR.md §1.10).
+
+    Args:
+        xyz: (M, 3) points ``(x, y, z)`` in metres.
+        point_cloud_range_min: ``(x_min, y_min, z_min)``.
+        voxel_size_xyz: voxel size at stride 1, ``(x, y, z)`` metres.
+        stride: the source's stride (1, 2, 4, 8).
+
+    Returns:
+        (M, 3) int64 ``(z, y, x)``.
+    """
+    lo = xyz.new_tensor(list(point_cloud_range_min))
+    vs = xyz.new_tensor(list(voxel_size_xyz))
+    cells = torch.floor((xyz - lo) / vs).long()
+    cells = torch.div(cells, stride, rounding_mode="floor")
+    return cells[:, [2, 1, 0]]
+
+
+def voxel_query(
+    query_xyz: torch.Tensor,
+    query_coords: torch.Tensor,
+    voxel_xyz: torch.Tensor,
+    voxel_coords: torch.Tensor,
+    spatial_shape: Sequence[int],
+    batch_size: int,
+    *,
+    radius: float,
+    nsample: int,
+    query_range: int | Sequence[int],
+    voxel_size_xyz: Sequence[float] | None = None,
+    method: Literal["auto", "dense", "sorted"] = "auto",
+    chunk_cells: int = 1 << 20,
+) -> NeighborIndex:
+    """OpenPCDet voxel query (see module docstring for the exact rule).
+
+    Args:
+        query_xyz: (M, 3) query points ``(x, y, z)`` in metres.
+        query_coords: (M, 4) integer ``(b, z, y, x)`` voxel coordinates of the queries at this stride; they may lie
+            outside the grid (only in-grid window cells are visited).
+        voxel_xyz: (N, 3) voxel centres ``(x, y, z)`` in metres.
+        voxel_coords: (N, 4) integer ``(b, z, y, x)`` voxel coordinates (unique).
+        spatial_shape: grid ``(D, H, W)``.
+        batch_size: B.
+        radius: ball radius in metres (kept: ``d² ≤ radius²``).
+        nsample: neighbours per query.
+        query_range: window half-widths ``(zr, yr, xr)`` in cells.
+        voxel_size_xyz: voxel size at this stride, enables window pruning (results unchanged, see module doc).
+        method: ``"dense"`` index volume, ``"sorted"`` key search, or ``"auto"`` (dense up to 2²⁷ cells).
+        chunk_cells: queries × window cells processed at once (memory bound).
+
+    Returns:
+        Indices (M, nsample) into the voxel rows and the empty mask (M,).
+    """
+    if nsample < 1:
+        raise ValueError("nsample must be ≥ 1")
+    device = voxel_xyz.device
+    m = query_xyz.shape[0]
+    n = voxel_xyz.shape[0]
+    d_, h_, w_ = (int(s) for s in spatial_shape)
+    if m == 0 or n == 0:
+        return NeighborIndex(
+            torch.zeros((m, nsample), dtype=torch.long, device=device), torch.ones(m, dtype=torch.bool, device=device)
+        )
+    offs = query_window(query_range, radius, voxel_size_xyz, device)
+    num_w = offs.shape[0]
+    vc = voxel_coords.long()
+    keys = ((vc[:, 0] * d_ + vc[:, 1]) * h_ + vc[:, 2]) * w_ + vc[:, 3]
+    cells = batch_size * d_ * h_ * w_
+    if method == "auto":
+        method = "dense" if cells <= (1 << 27) else "sorted"
+    if method == "dense":
+        volume = torch.full((cells,), -1, dtype=torch.int32 if n < 2**31 else torch.long, device=device)
+        volume[keys] = torch.arange(n, dtype=volume.dtype, device=device)
+        sorted_keys = perm = None
+    elif method == "sorted":
+        sorted_keys, perm = torch.sort(keys)
+        volume = None
+    else:
+        raise ValueError(f"unknown method {method!r}")
+    qc = query_coords.long()
+    radius2 = torch.tensor(radius, dtype=voxel_xyz.dtype, device=device).square()
+    chunk = max(1, chunk_cells // num_w)
+    idx_parts, empty_parts = [], []
+    for s in range(0, m, chunk):
+        q = qc[s : s + chunk]
+        mc = q.shape[0]
+        z = q[:, 1:2] + offs[:, 0]
+        y = q[:, 2:3] + offs[:, 1]
+        x = q[:, 3:4] + offs[:, 2]
+        inb = (z >= 0) & (z < d_) & (y >= 0) & (y < h_) & (x >= 0) & (x < w_)
+        lin = ((q[:, 0:1] * d_ + z) * h_ + y) * w_ + x
+        lin = torch.where(inb, lin, 0)
+        if volume is not None:
+            found = volume[lin].long()
+            found = torch.where(inb, found, -1)
+        else:
+            pos = torch.searchsorted(sorted_keys, lin).clamp_(max=n - 1)
+            found = torch.where(inb & (sorted_keys[pos] == lin), perm[pos], -1)
+        flat = (found >= 0).view(-1).nonzero().squeeze(1)  # query-major, window order
+        rows = torch.div(flat, num_w, rounding_mode="floor")
+        vox = found.view(-1).index_select(0, flat)
+        cxyz = voxel_xyz.index_select(0, vox)
+        qxyz = query_xyz[s : s + chunk].index_select(0, rows)
+        dx = cxyz[:, 0] - qxyz[:, 0]
+        dy = cxyz[:, 1] - qxyz[:, 1]
+        dz = cxyz[:, 2] - qxyz[:, 2]
+        hit = (dx * dx + dy * dy + dz * dz) <= radius2
+        idx, empty = first_hits(rows[hit], vox[hit], mc, nsample)
+        idx_parts.append(idx)
+        empty_parts.append(empty)
+    return NeighborIndex(torch.cat(idx_parts), torch.cat(empty_parts))
+
+
+def gather_neighbors(features: torch.Tensor, neighbors: NeighborIndex) -> torch.Tensor:
+    """Group features by a neighbour index: ``(N, C)`` → ``(M, nsample, C)``, zero for empty queries.
+
+    Differentiable w.r.t. ``features`` (autograd's index_select backward scatters the gradient back).
+
+    Args:
+        features: (N, C) features of the searched set (voxels or points).
+        neighbors: result of :func:`voxel_query` or :func:`~detector.ops.ball_query.ball_query`.
+
+    Returns:
+        (M, nsample, C) grouped features.
+    """
+    m, k = neighbors.idx.shape
+    if features.shape[0] == 0:  # every query is empty
+        return features.new_zeros((m, k, features.shape[1]))
+    grouped = features.index_select(0, neighbors.idx.reshape(-1)).view(m, k, features.shape[1])
+    return grouped.masked_fill(neighbors.empty.view(m, 1, 1), 0)

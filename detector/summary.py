@@ -1,0 +1,75 @@
+"""``python -m detector.summary --preset NAME``: parameters per module and in total, and the config.
+
+Reference counts (`../shared/reference/DETECTOR.md` §2.4, §5.1): Voxel-RCNN (Car) 7.59 M (``voxel_rcnn_car``);
+POP-Fuse with 32-channel inputs 22.48 M for L = 4 (``pop_rcnn_v``) and 16.20 M for L = 3 (``pop_rcnn_v_release``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from torch import nn
+
+from detector.cli import ArgumentParser, UsageError, parse, run_guarded
+from detector.config import PRESETS, ConfigError, preset
+
+__all__ = ["main", "parameter_table"]
+
+
+def _count(m: nn.Module) -> int:
+    return sum(p.numel() for p in m.parameters())
+
+
+def parameter_table(model: nn.Module, depth: int = 2) -> list[tuple[str, int]]:
+    """(dotted module name, parameters) rows down to ``depth`` levels, children before the total."""
+    rows: list[tuple[str, int]] = []
+
+    def walk(m: nn.Module, prefix: str, level: int) -> None:
+        for name, child in m.named_children():
+            n = _count(child)
+            if n == 0:
+                continue
+            full = f"{prefix}{name}"
+            rows.append((full, n))
+            if level < depth:
+                walk(child, f"{full}.", level + 1)
+
+    walk(model, "", 1)
+    rows.append(("total", _count(model)))
+    return rows
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the exit status."""
+    parser = ArgumentParser(prog="python -m detector.summary", description="Parameters of a detector preset.")
+    parser.add_argument("--preset", default="pop_rcnn_v", help=f"one of: {', '.join(PRESETS)}")
+    parser.add_argument("--checkpoint", help="a .safetensors checkpoint instead of a preset")
+    parser.add_argument("--depth", type=int, default=1, help="module nesting shown (default 1)")
+    parser.add_argument("--config", action="store_true", help="also print the full config")
+    args = parse(parser, argv)
+
+    def body() -> int:
+        from detector.model import PopRcnn
+
+        if args.checkpoint:
+            from detector.checkpoint import read_checkpoint_config
+
+            cfg = read_checkpoint_config(args.checkpoint)
+        else:
+            try:
+                cfg = preset(args.preset)
+            except ConfigError as e:
+                raise UsageError(str(e)) from None
+        model = PopRcnn(cfg)
+        print(f"{cfg.name}: {', '.join(cfg.class_names)}")
+        for name, n in parameter_table(model, args.depth):
+            print(f"  {name:<40} {n:>12,d}  {n / 1e6:8.3f} M")
+        if args.config:
+            print(cfg.describe())
+        return 0
+
+    return run_guarded(parser.prog, body)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

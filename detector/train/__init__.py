@@ -1,0 +1,1 @@
+"""Training: targets, losses, augmentation, the data pipeline and the loop (``python -m detector.train``)."""
