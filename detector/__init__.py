@@ -1,6 +1,7 @@
 """POP-RCNN in pure PyTorch: box geometry, frame I/O, the simulator, and the detector.
 
-Paper: ``../shared/paper/pop-rcnn.tex``. Importing ``detector`` needs only torch and numpy.
+Paper: ``../shared/paper/pop-rcnn.tex``. Importing ``detector`` needs only torch and numpy; the model is imported on
+first use, so ``import detector.boxes`` stays light.
 
     >>> import detector
     >>> model = detector.load_model("pop_rcnn_v_lite")          # a preset (untrained) or a .safetensors checkpoint
@@ -8,8 +9,28 @@ Paper: ``../shared/paper/pop-rcnn.tex``. Importing ``detector`` needs only torch
     >>> out.detections.boxes, out.trace.grid.levels[0].points
 """
 
-from detector.config import DetectorConfig, preset
-from detector.model import PopRcnn, load_model
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from detector.config import DetectorConfig, preset
+    from detector.model import PopRcnn, load_model
 
 __all__ = ["DetectorConfig", "PopRcnn", "load_model", "preset"]
 __version__ = "0.1.0"
+
+_LAZY = {
+    "DetectorConfig": "detector.config",
+    "preset": "detector.config",
+    "PopRcnn": "detector.model",
+    "load_model": "detector.model",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'detector' has no attribute {name!r}")

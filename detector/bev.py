@@ -25,8 +25,8 @@ def height_compression(x: SparseTensor) -> Tensor:
     return dense.reshape(b, c * d, h, w)
 
 
-def _bn(c: int) -> nn.BatchNorm2d:
-    return nn.BatchNorm2d(c, eps=1e-3, momentum=0.01)
+def _bn(c: int, momentum: float) -> nn.BatchNorm2d:
+    return nn.BatchNorm2d(c, eps=1e-3, momentum=momentum)
 
 
 class BevBackbone(nn.Module):
@@ -50,16 +50,18 @@ class BevBackbone(nn.Module):
             layers: list[nn.Module] = [
                 nn.ZeroPad2d(1),
                 nn.Conv2d(cin, cout, 3, stride=cfg.layer_strides[i], bias=False),
-                _bn(cout),
+                _bn(cout, cfg.bn_momentum),
                 nn.ReLU(),
             ]
             for _ in range(cfg.layer_nums[i]):
-                layers += [nn.Conv2d(cout, cout, 3, padding=1, bias=False), _bn(cout), nn.ReLU()]
+                layers += [nn.Conv2d(cout, cout, 3, padding=1, bias=False), _bn(cout, cfg.bn_momentum), nn.ReLU()]
             self.blocks.append(nn.Sequential(*layers))
             up = cfg.upsample_strides[i]
             cu = cfg.num_upsample_filters[i]
             self.deblocks.append(
-                nn.Sequential(nn.ConvTranspose2d(cout, cu, up, stride=up, bias=False), _bn(cu), nn.ReLU())
+                nn.Sequential(
+                    nn.ConvTranspose2d(cout, cu, up, stride=up, bias=False), _bn(cu, cfg.bn_momentum), nn.ReLU()
+                )
             )
             cin = cout
         self.out_channels = cfg.out_channels

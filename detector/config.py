@@ -90,6 +90,8 @@ class BevConfig:
     """Deconv stride of each block's upsampling branch."""
     num_upsample_filters: tuple[int, ...] = (128, 128)
     """Channels of each upsampling branch; their sum is the BEV feature width."""
+    bn_momentum: float = 0.01
+    """BatchNorm momentum (PyTorch convention; OpenPCDet's 0.01)."""
 
     @property
     def out_channels(self) -> int:
@@ -468,7 +470,6 @@ def _lite(cfg: DetectorConfig, name: str) -> DetectorConfig:
     return replace(
         cfg,
         name=name,
-        voxel=VoxelConfig(max_voxels_train=16000, max_voxels_test=24000),
         backbone=replace(cfg.backbone, channels=(8, 16, 32, 32), out_channels=32),
         bev=BevConfig(layer_nums=(2, 2), num_filters=(32, 64), num_upsample_filters=(48, 48)),
         rpn=replace(cfg.rpn, nms_train=NmsConfig(4096, 256, 0.8), nms_test=NmsConfig(1024, 64, 0.7)),

@@ -46,5 +46,10 @@ fi
 target="."; [ -n "$extra" ] && target=".[$extra]"
 say "installing the project: pip install -e '$target' (first run downloads rerun-sdk, open3d, viser: a few minutes)"
 "${pip[@]}" install -q -e "$target"
+if [ "$extra" = "dev" ] && ! .venv/bin/python -c "import importlib.util as u; exit(u.find_spec('mmdet3d') is None)"; then
+  # Only its KITTI eval.py is read, by the test that checks our AP against the official code; it is never imported.
+  say "installing mmdet3d==1.4.0 without dependencies (reference KITTI evaluation for the tests)"
+  "${pip[@]}" install -q --no-deps mmdet3d==1.4.0
+fi
 touch "$stamp"
 say "done"

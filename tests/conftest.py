@@ -104,9 +104,9 @@ def tiny_config(**head_changes: object):
     return replace(
         cfg,
         name="tiny",
-        voxel=VoxelConfig((0.0, -16.0, -3.0, 32.0, 16.0, 1.0), (0.1, 0.1, 0.1), 5, 8000, 8000),
-        backbone=replace(cfg.backbone, channels=(4, 8, 16, 16), out_channels=16),
-        bev=BevConfig(layer_nums=(1, 1), num_filters=(16, 32), num_upsample_filters=(16, 16)),
+        voxel=VoxelConfig((0.0, -16.0, -3.0, 32.0, 16.0, 1.0), (0.1, 0.1, 0.1), 5, 20000, 20000),
+        backbone=replace(cfg.backbone, channels=(4, 8, 16, 16), out_channels=16, bn_momentum=0.1),
+        bev=BevConfig(layer_nums=(1, 1), num_filters=(16, 32), num_upsample_filters=(16, 16), bn_momentum=0.1),
         rpn=replace(cfg.rpn, nms_train=NmsConfig(512, 32, 0.8), nms_test=NmsConfig(512, 16, 0.7)),
         pool=RoiPoolConfig(levels=levels),
         fuse=replace(cfg.fuse, depth=3, internal_channels=16, out_channels=8),

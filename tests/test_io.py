@@ -161,6 +161,7 @@ def test_label_round_trip_with_score_and_dontcare(tmp_path: Path) -> None:
         ("Car 0 0 0 1 2 3 4 1 1 1 0 0", r"l\.txt:2: expected 15 fields \(16 with a score\), got 13"),
         ("Car 0 0 0 1 2 3 4 1 1 1 0 0 x 0", r"l\.txt:2: field 'x' is not a number"),
         ("Car 0 7 0 1 2 3 4 1 1 1 0 0 1 0", r"l\.txt:2: occluded must be an integer 0-3"),
+        ("Car 0 1.5 0 1 2 3 4 1 1 1 0 0 1 0", r"l\.txt:2: occluded must be an integer"),
         ("Car 0 0 0 1 2 3 4 1 1 1 0 0 nan 0", r"l\.txt:2: non-finite"),
     ],
 )

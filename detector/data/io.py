@@ -82,6 +82,9 @@ def atomic_write(path: str | os.PathLike[str], mode: str = "w") -> Iterator[IO]:
     try:
         with os.fdopen(fd, mode) as f:
             yield f
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the file the usual permissions
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -344,9 +347,8 @@ def _parse_label_line(line: str, where: str) -> KittiObject:
         raise LabelError(f"{where}: field {bad!r} is not a number") from None
     if not all(math.isfinite(v) for v in nums):
         raise LabelError(f"{where}: non-finite value in label line")
-    if nums[1] != int(nums[1]) or not 0 <= nums[1] <= 3:
-        if not (fields[0] == "DontCare" and nums[1] == -1):
-            raise LabelError(f"{where}: occluded must be an integer 0-3, got {fields[2]!r}")
+    if nums[1] != int(nums[1]) or not -1 <= nums[1] <= 3:  # -1 = unknown (DontCare, and detector result files)
+        raise LabelError(f"{where}: occluded must be an integer 0-3 (or -1 for unknown), got {fields[2]!r}")
     return KittiObject(
         type=fields[0],
         truncated=nums[0],

@@ -1,0 +1,405 @@
+"""The training loop: ``python -m detector.train --preset NAME --data DIR --out RUN_DIR``.
+
+Voxel-RCNN / POP-RCNN recipe (`../shared/reference/DETECTOR.md` §1.14): ``adam_onecycle`` = Adam with decoupled weight
+decay (``torch.optim.AdamW``, betas (0.95, 0.99)) under a one-cycle schedule (``torch.optim.lr_scheduler.OneCycleLR``:
+LR/10 → LR by cosine over the first 40 % then down to LR/10/1e4, β1 0.95 → 0.85 → 0.95), gradient-norm clipping at 10.
+
+Multi-process data parallelism is PyTorch's own: launch with ``torchrun --nproc_per_node=N -m detector.train ...``
+(``--nnodes`` to span machines); each rank trains on its shard from a ``DistributedSampler`` inside
+``DistributedDataParallel`` (gloo on CPU, nccl on GPU; BatchNorm statistics stay per rank, as DDP leaves them); losses
+are averaged over ranks for the log, and only rank 0 writes logs and checkpoints.
+
+A run folder holds ``config.json`` (detector), ``train_config.json``, ``train_log.csv`` (every loss term, lr, seconds
+per iteration), ``last.safetensors`` + ``state.pt`` (resume point: optimizer, schedule, RNG states, iteration) and, at
+the end, ``model.safetensors``. ``--resume`` continues from ``state.pt`` and reproduces the uninterrupted run exactly
+for a fixed seed: a sample's augmentation is seeded by (seed, epoch, index), the epoch order by (seed, epoch), and the
+RNGs of dropout and RoI sampling are restored.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+from torch import nn
+from torch.utils.data import DataLoader, DistributedSampler
+
+from detector.checkpoint import load_checkpoint, save_checkpoint
+from detector.cli import ArgumentParser, UsageError, parse, run_guarded
+from detector.config import ConfigError, DetectorConfig, preset
+from detector.data.io import DataError, atomic_write
+from detector.model import PopRcnn
+from detector.train.augment import AugmentConfig, GtDatabase
+from detector.train.data import TrainDataset, collate
+
+__all__ = ["TrainConfig", "main", "train"]
+
+LOSS_TERMS = ("rpn_cls", "rpn_loc", "rpn_dir", "rcnn_cls", "rcnn_reg", "rcnn_corner", "total")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation and data settings of a run."""
+
+    epochs: int = 80
+    """Passes over the training split (ignored when ``iters`` is set)."""
+    iters: int | None = None
+    """Total iterations; overrides ``epochs``."""
+    batch_size: int = 2
+    """Frames per iteration per process."""
+    lr: float = 0.01
+    """Peak learning rate (0.01 OpenPCDet, 0.00707 the release, 0.007 the paper)."""
+    weight_decay: float = 0.01
+    """Decoupled weight decay."""
+    moms: tuple[float, float] = (0.95, 0.85)
+    """β1 at the start / at the peak of the one cycle."""
+    pct_start: float = 0.4
+    """Share of the schedule spent warming up."""
+    div_factor: float = 10.0
+    """Initial LR = lr / div_factor; final LR = initial / 1e4."""
+    grad_clip: float = 10.0
+    """Gradient-norm clipping."""
+    seed: int = 0
+    """Seeds augmentation, epoch order, dropout and RoI sampling."""
+    num_workers: int = 0
+    """DataLoader workers per process."""
+    checkpoint_every: int = 100
+    """Iterations between resume points (and at the end of every epoch)."""
+    val_every: int = 0
+    """Epochs between validations on the ``val`` split (0 = never)."""
+    val_frames: int = 50
+    """Frames of the val split used by the periodic validation."""
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    """Augmentation chain."""
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# distributed plumbing
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Dist:
+    rank: int = 0
+    world: int = 1
+    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed(device: str) -> Dist:
+    """Join the process group when launched by torchrun (WORLD_SIZE > 1)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return Dist(0, 1, torch.device(device))
+    rank = int(os.environ["RANK"])
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    use_cuda = device.startswith("cuda")
+    torch.distributed.init_process_group("nccl" if use_cuda else "gloo")
+    dev = torch.device(f"cuda:{local}") if use_cuda else torch.device("cpu")
+    if use_cuda:
+        torch.cuda.set_device(dev)
+    return Dist(rank, world, dev)
+
+
+def _all_mean(values: torch.Tensor, dist: Dist) -> torch.Tensor:
+    if dist.world > 1:
+        values = values.clone()
+        torch.distributed.all_reduce(values)
+        values /= dist.world
+    return values
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# the loop
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def _batches(dataset: TrainDataset, tc: TrainConfig, dist: Dist, epoch: int, skip: int) -> Iterator:
+    dataset.set_epoch(epoch)
+    sampler = DistributedSampler(dataset, num_replicas=dist.world, rank=dist.rank, shuffle=True, seed=tc.seed)
+    sampler.set_epoch(epoch)
+    idx = list(sampler)
+    batches = [idx[i : i + tc.batch_size] for i in range(0, len(idx), tc.batch_size)][skip:]
+    return iter(DataLoader(dataset, batch_sampler=batches, collate_fn=collate, num_workers=tc.num_workers))
+
+
+def iters_per_epoch(num_frames: int, tc: TrainConfig, world: int) -> int:
+    """Iterations per epoch for every rank (DistributedSampler pads the split to a multiple of the world size)."""
+    return max(1, math.ceil(math.ceil(num_frames / world) / tc.batch_size))
+
+
+def _optimizer(model: nn.Module, tc: TrainConfig, total: int) -> tuple[torch.optim.Optimizer, object]:
+    opt = torch.optim.AdamW(
+        model.parameters(), lr=tc.lr / tc.div_factor, betas=(tc.moms[0], 0.99), weight_decay=tc.weight_decay
+    )
+    sched = torch.optim.lr_scheduler.OneCycleLR(
+        opt,
+        max_lr=tc.lr,
+        total_steps=max(total, 2),
+        pct_start=tc.pct_start,
+        anneal_strategy="cos",
+        cycle_momentum=True,
+        base_momentum=tc.moms[1],
+        max_momentum=tc.moms[0],
+        div_factor=tc.div_factor,
+        final_div_factor=1e4,
+    )
+    return opt, sched
+
+
+def train(
+    cfg: DetectorConfig,
+    data: str | os.PathLike[str],
+    out: str | os.PathLike[str],
+    tc: TrainConfig,
+    *,
+    resume: bool = False,
+    device: str = "cpu",
+    gt_database: str | os.PathLike[str] | None = None,
+    stop_after: int | None = None,
+    progress: bool = True,
+) -> PopRcnn:
+    """Train ``cfg`` on ``data``'s train split into the run folder ``out`` (see the module docstring).
+
+    ``stop_after`` ends the process's work after that many iterations of this call (to test interruption); the run
+    folder then resumes from there.
+    """
+    from tqdm.auto import tqdm
+
+    dist = init_distributed(device)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    db = None
+    if tc.augment.gt_sampling:
+        db_path = Path(gt_database) if gt_database else Path(data) / "gt_database"
+        db = GtDatabase.load(db_path)
+    dataset = TrainDataset(data, "train", cfg, tc.augment, tc.seed, db)
+    if len(dataset) == 0:
+        raise DataError(f"{data}: the train split has no frames")
+    per_epoch = iters_per_epoch(len(dataset), tc, dist.world)
+    total = tc.iters if tc.iters is not None else tc.epochs * per_epoch
+
+    torch.manual_seed(tc.seed + 1000 * dist.rank)
+    model = PopRcnn(cfg).to(dist.device)
+    gen = torch.Generator().manual_seed(tc.seed * 7919 + dist.rank)
+    opt, sched = _optimizer(model, tc, total)
+    start = 0
+    state_path = out / "state.pt"
+    if resume:
+        if not state_path.is_file():
+            raise UsageError(f"{out}: nothing to resume (no state.pt)")
+        state = torch.load(state_path, map_location="cpu", weights_only=True)
+        loaded = load_checkpoint(out / "last.safetensors", config=cfg)
+        model.load_state_dict(loaded.state_dict())
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        start = int(state["iteration"])
+        torch.set_rng_state(state["torch_rng"][dist.rank])
+        gen.set_state(state["roi_rng"][dist.rank])
+    elif dist.main:
+        with atomic_write(out / "config.json", "w") as f:
+            f.write(cfg.to_json() + "\n")
+        with atomic_write(out / "train_config.json", "w") as f:
+            json.dump(asdict(tc), f, indent=2)
+    net: nn.Module = model
+    if dist.world > 1:
+        net = nn.parallel.DistributedDataParallel(
+            model, device_ids=[dist.device.index] if dist.device.type == "cuda" else None
+        )
+    model.train()
+    log_path = out / "train_log.csv"
+    log_file = None
+    if dist.main:
+        new = not log_path.exists() or not resume
+        log_file = open(log_path, "w" if new else "a", newline="")
+        writer = csv.writer(log_file)
+        if new:
+            writer.writerow(["iteration", "epoch", "lr", *LOSS_TERMS, "seconds"])
+    bar = tqdm(total=total, initial=start, desc=f"train {cfg.name}", unit="it", disable=not (progress and dist.main))
+    it = start
+    done_here = 0
+    try:
+        while it < total:
+            epoch, skip = divmod(it, per_epoch)
+            for batch, gt in _batches(dataset, tc, dist, epoch, skip):
+                if it >= total:
+                    break
+                t0 = time.perf_counter()
+                out_ = net(batch.to(dist.device), targets=gt.to(dist.device), generator=gen)
+                losses = out_.losses
+                assert losses is not None
+                opt.zero_grad(set_to_none=True)
+                losses["total"].backward()
+                nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
+                opt.step()
+                lr = opt.param_groups[0]["lr"]
+                sched.step()
+                it += 1
+                done_here += 1
+                vals = _all_mean(torch.stack([losses[k].detach().float() for k in LOSS_TERMS]).cpu(), dist)
+                sec = time.perf_counter() - t0
+                if dist.main:
+                    writer.writerow([it, epoch, f"{lr:.6g}", *(f"{v:.6f}" for v in vals.tolist()), f"{sec:.3f}"])
+                    log_file.flush()
+                    bar.set_postfix(
+                        loss=f"{vals[-1]:.3f}",
+                        rpn=f"{vals[0] + vals[1] + vals[2]:.3f}",
+                        rcnn=f"{vals[3] + vals[4] + vals[5]:.3f}",
+                        lr=f"{lr:.2e}",
+                    )
+                    bar.update(1)
+                end_of_epoch = it % per_epoch == 0
+                if it % tc.checkpoint_every == 0 or end_of_epoch or it == total:
+                    _save_state(model, opt, sched, gen, it, out, dist)
+                if end_of_epoch and tc.val_every and (it // per_epoch) % tc.val_every == 0 and dist.main:
+                    _validate(model, data, tc, out, it, dist)
+                if stop_after is not None and done_here >= stop_after:
+                    return model
+        if dist.main:
+            save_checkpoint(model, out / "model.safetensors")
+        return model
+    finally:
+        bar.close()
+        if log_file is not None:
+            log_file.close()
+        if dist.world > 1 and torch.distributed.is_initialized():
+            torch.distributed.barrier()
+
+
+def _save_state(model: PopRcnn, opt, sched, gen: torch.Generator, it: int, out: Path, dist: Dist) -> None:
+    rngs = [torch.get_rng_state()]
+    gens = [gen.get_state()]
+    if dist.world > 1:
+        rngs = [torch.empty_like(rngs[0]) for _ in range(dist.world)]
+        gens = [torch.empty_like(gens[0]) for _ in range(dist.world)]
+        torch.distributed.all_gather_object(rngs, torch.get_rng_state())
+        torch.distributed.all_gather_object(gens, gen.get_state())
+    if not dist.main:
+        return
+    save_checkpoint(model, out / "last.safetensors")
+    state = {
+        "iteration": it,
+        "optimizer": opt.state_dict(),
+        "scheduler": sched.state_dict(),
+        "torch_rng": rngs,
+        "roi_rng": gens,
+    }
+    with atomic_write(out / "state.pt", "wb") as f:
+        torch.save(state, f)
+
+
+def _validate(model: PopRcnn, data: str | os.PathLike[str], tc: TrainConfig, out: Path, it: int, dist: Dist) -> None:
+    """KITTI 3D AP R40 (Moderate) per class on the first ``val_frames`` frames of the val split, logged to CSV."""
+    from detector.data.kitti import KittiDataset
+
+    try:
+        from workbench.analysis.kitti_ap import evaluate_kitti
+        from workbench.analysis.matching import FrameRecord, build_inputs
+        from workbench.evaluate import detections_to_kitti
+    except ImportError:  # the workbench is an optional part of the install
+        return
+    try:
+        ds = KittiDataset(data, split="val")
+    except DataError:
+        return
+    model.eval()
+    records = []
+    with torch.no_grad():
+        for fid in ds.ids[: tc.val_frames]:
+            fr = ds.frame(fid)
+            if fr.calib is None or fr.objects is None:
+                continue
+            det = model.detect(fr.points).detections
+            names = [model.cfg.class_names[int(k) - 1] for k in det.labels.tolist()]
+            preds = detections_to_kitti(det.boxes.cpu().numpy(), det.scores.cpu().numpy(), names, fr.calib)
+            records.append(FrameRecord(fid, fr.objects, preds, fr.calib))
+    model.train()
+    if not records:
+        return
+    res = evaluate_kitti(
+        build_inputs(records), categories=model.cfg.class_names, metrics=("3d",), overlap_sets=("strict",)
+    )
+    row = {"iteration": it}
+    for c in model.cfg.class_names:
+        row[f"{c}_3d_r40_moderate"] = round(float(res.get("3d", c, "Moderate").ap_r40), 2)
+    path = out / "val_log.csv"
+    new = not path.exists()
+    with open(path, "a", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(row))
+        if new:
+            w.writeheader()
+        w.writerow(row)
+    print("val " + ", ".join(f"{k} {v}" for k, v in row.items()))
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# CLI
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the exit status."""
+    p = ArgumentParser(prog="python -m detector.train", description="Train a POP-RCNN / Voxel-RCNN preset.")
+    p.add_argument("--preset", default="pop_rcnn_v_lite", help="detector preset (python -m detector.summary lists)")
+    p.add_argument("--data", required=True, help="KITTI-layout dataset root with ImageSets/train.txt")
+    p.add_argument("--out", required=True, help="run folder (logs, checkpoints)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--epochs", type=int, help="passes over the train split (default 80)")
+    g.add_argument("--iters", type=int, help="total iterations (instead of epochs)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its last resume point")
+    p.add_argument("--batch-size", type=int, default=2)
+    p.add_argument("--lr", type=float, default=0.01)
+    p.add_argument("--weight-decay", type=float, default=0.01)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=0, help="DataLoader workers per process")
+    p.add_argument("--checkpoint-every", type=int, default=100)
+    p.add_argument("--val-every", type=int, default=0, help="epochs between validations on the val split (0 = off)")
+    p.add_argument("--no-augment", action="store_true", help="no augmentation at all")
+    p.add_argument("--no-gt-sampling", action="store_true", help="augment without GT database sampling")
+    p.add_argument("--gt-database", help="GT database folder (default DATA/gt_database)")
+    p.add_argument("--device", default="cpu")
+    args = parse(p, argv)
+
+    def body() -> int:
+        try:
+            cfg = preset(args.preset)
+        except ConfigError as e:
+            raise UsageError(str(e)) from None
+        for name in ("batch_size", "workers", "checkpoint_every"):
+            if getattr(args, name) < (0 if name == "workers" else 1):
+                raise UsageError(f"--{name.replace('_', '-')} must be positive")
+        if (args.epochs is not None and args.epochs < 1) or (args.iters is not None and args.iters < 1):
+            raise UsageError("--epochs/--iters must be at least 1")
+        aug = AugmentConfig(gt_sampling=not args.no_gt_sampling)
+        if args.no_augment:
+            aug = AugmentConfig(gt_sampling=False, flip=False, rotation=0.0, scaling=(1.0, 1.0))
+        tc = TrainConfig(
+            epochs=args.epochs or 80,
+            iters=args.iters,
+            batch_size=args.batch_size,
+            lr=args.lr,
+            weight_decay=args.weight_decay,
+            seed=args.seed,
+            num_workers=args.workers,
+            checkpoint_every=args.checkpoint_every,
+            val_every=args.val_every,
+            augment=aug,
+        )
+        if args.device.startswith("cuda") and not torch.cuda.is_available():
+            raise UsageError("--device cuda asked for, but no CUDA device is available")
+        train(cfg, args.data, args.out, tc, resume=args.resume, device=args.device, gt_database=args.gt_database)
+        if int(os.environ.get("RANK", "0")) == 0:
+            print(f"wrote {Path(args.out) / 'model.safetensors'}")
+        return 0
+
+    return run_guarded(p.prog, body)

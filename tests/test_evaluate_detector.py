@@ -1,0 +1,112 @@
+"""workbench.evaluate running the detector itself: one process, and sharded over two torchrun ranks."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pandas as pd
+import pytest
+import torch
+
+from detector.checkpoint import save_checkpoint
+from detector.model import PopRcnn
+from workbench.evaluate import main as evaluate_main
+from workbench.inspect import DEMO_CHECKPOINT
+
+sys.path.insert(0, str(Path(__file__).parent))
+from conftest import tiny_config
+from test_train import _write_frames
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    root = tmp_path_factory.mktemp("evaldata")
+    _write_frames(root, 4)
+    torch.manual_seed(0)
+    ckpt = save_checkpoint(PopRcnn(tiny_config()).eval(), root / "tiny.safetensors")
+    return root, ckpt
+
+
+def test_evaluate_runs_the_detector_and_writes_predictions(setup: tuple[Path, Path], tmp_path: Path) -> None:
+    root, ckpt = setup
+    out = tmp_path / "out"
+    assert (
+        evaluate_main(
+            [
+                "--data",
+                str(root),
+                "--split",
+                "val",
+                "--checkpoint",
+                str(ckpt),
+                "--out",
+                str(out),
+                "--quiet",
+                "--no-figures",
+            ]
+        )
+        == 0
+    )
+    preds = sorted(p.name for p in (out / "predictions").iterdir())
+    assert preds == ["000000.txt", "000001.txt", "000002.txt", "000003.txt"]
+    table = pd.read_csv(out / "metrics.csv")
+    assert list(table.columns) == ["metric", "category", "difficulty", "range", "iou", "value", "num_gt"]
+    assert table[(table.metric == "kitti_3d_r40") & (table.category == "Car")].num_gt.max() == 12
+
+
+@pytest.mark.skipif(DEMO_CHECKPOINT.is_file(), reason="a demo model exists: evaluate then defaults to it")
+def test_evaluate_without_any_source_says_what_to_give(
+    setup: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    root, _ = setup
+    assert evaluate_main(["--data", str(root), "--out", str(tmp_path / "o")]) == 2
+    assert "give --predictions, --checkpoint or --preset" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+def test_sharded_evaluation_with_torchrun(setup: tuple[Path, Path], tmp_path: Path) -> None:
+    root, ckpt = setup
+    single, sharded = tmp_path / "single", tmp_path / "sharded"
+    assert (
+        evaluate_main(["--data", str(root), "--checkpoint", str(ckpt), "--out", str(single), "--quiet", "--no-figures"])
+        == 0
+    )
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--nproc_per_node=2",
+            "--master_addr=127.0.0.1",
+            f"--master_port={port}",
+            "-m",
+            "workbench.evaluate",
+            "--data",
+            str(root),
+            "--checkpoint",
+            str(ckpt),
+            "--out",
+            str(sharded),
+            "--quiet",
+            "--no-figures",
+        ],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        env=env,
+        timeout=600,
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    for name in ("000000.txt", "000003.txt"):
+        assert (sharded / "predictions" / name).read_text() == (single / "predictions" / name).read_text()
+    assert (sharded / "metrics.csv").read_text() == (single / "metrics.csv").read_text()

@@ -1,0 +1,422 @@
+"""Training: targets and losses against hand-computed values, augmentation invariants, every preset's gradients,
+over-fitting, exact resume, and torchrun data parallelism on CPU."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import socket
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from detector.boxes import count_points_in_boxes, iou_3d
+from detector.checkpoint import load_checkpoint
+from detector.config import PRESETS, AnchorConfig, NmsConfig, RoiHeadConfig, RpnConfig, preset
+from detector.data import io
+from detector.model import PopRcnn
+from detector.stages import GroundTruth, PointBatch
+from detector.train.augment import AugmentConfig, GtDatabase, augment, build_gt_database, gt_sample
+from detector.train.loop import TrainConfig, train
+from detector.train.loop import main as train_main
+from detector.train.losses import corner_loss, rcnn_losses, rpn_losses, sigmoid_focal_loss, smooth_l1
+from detector.train.targets import assign_anchor_targets, canonical_targets, nearest_bev_iou, sample_rois
+
+sys.path.insert(0, str(Path(__file__).parent))
+from conftest import synthetic_scene, tiny_config
+
+REPO = Path(__file__).resolve().parents[1]
+CAR = AnchorConfig("Car", (4.0, 2.0, 1.5), -1.75, rotations=(0.0, math.pi / 2), matched_iou=0.6, unmatched_iou=0.45)
+
+
+# ------------------------------------------------------------------------------------------------ targets
+
+
+def test_nearest_bev_iou_swaps_near_90_degrees() -> None:
+    a = torch.tensor([[0.0, 0.0, 0.0, 4.0, 2.0, 1.0, 0.0]])
+    b = torch.tensor([[0.0, 0.0, 0.0, 4.0, 2.0, 1.0, math.pi / 2], [1.0, 0.0, 0.0, 4.0, 2.0, 1.0, 0.1]])
+    iou = nearest_bev_iou(a, b)
+    # b0 becomes a 2 x 4 rectangle: overlap 2 x 2 = 4 of union 8 + 8 - 4
+    assert iou[0, 0].item() == pytest.approx(4 / 12)
+    assert iou[0, 1].item() == pytest.approx(6 / 10)  # 3 x 2 overlap, heading 0.1 stays unswapped
+
+
+def _anchors(xs: list[float]) -> torch.Tensor:
+    a = torch.zeros(1, len(xs), 2, 7)
+    a[0, :, :, 0] = torch.tensor(xs)[:, None]
+    a[..., 2] = -1.0
+    a[..., 3:6] = torch.tensor([4.0, 2.0, 1.5])
+    a[..., 6] = torch.tensor([0.0, math.pi / 2])
+    return a
+
+
+def test_anchor_assignment_hand_computed() -> None:
+    cfg = RpnConfig(anchors=(CAR,))
+    anchors = _anchors([0.0, 1.0, 10.0])  # (1, 3 cells, 2 rotations)
+    gt = torch.tensor([[0.2, 0.0, -1.0, 4.0, 2.0, 1.5, 0.05]])
+    t = assign_anchor_targets(anchors, gt, torch.tensor([1]), cfg)
+    # IoU with the rotation-0 anchors at x = 0 and 1: 3.8*2/(16-7.6)=0.905 and 3.2*2/(16-6.4)=0.667 -> positive;
+    # the rotated anchors (2 x 4 nearest rects): 2*2/(16-4) = 0.333 < 0.45 -> background; x = 10: background
+    assert t.labels.tolist() == [1, 0, 1, 0, 0, 0]
+    shifted = assign_anchor_targets(anchors, gt + torch.tensor([1.3, 0, 0, 0, 0, 0, 0]), torch.tensor([1]), cfg)
+    # now x = 1.5: IoU 0.5 / 0.5 with the x = 0 / x = 1 anchors... x=0: 2.5*2/(16-5)=0.4545 -> ignore (between)
+    assert shifted.labels[0].item() == -1 and shifted.labels[2].item() == 1
+    assert t.reg_weights.tolist() == [1, 0, 1, 0, 0, 0]
+    d = math.hypot(4, 2)
+    assert t.box_targets[0].tolist() == pytest.approx([0.2 / d, 0, 0, 0, 0, 0, 0.05], abs=1e-6)
+    assert t.box_targets[2, 0].item() == pytest.approx(-0.8 / d, abs=1e-6)
+    assert t.dir_targets[0].item() == 1  # 0.05 - pi/4 wraps into the upper half of [0, 2 pi)
+
+
+def test_anchor_assignment_forces_best_anchor_and_handles_no_gt() -> None:
+    cfg = RpnConfig(anchors=(CAR,))
+    anchors = _anchors([0.0, 3.5])
+    far = torch.tensor([[2.5, 0.0, -1.0, 1.0, 1.0, 1.5, 0.0]])  # tiny GT: every IoU below 0.45
+    t = assign_anchor_targets(anchors, far, torch.tensor([1]), cfg)
+    ious = nearest_bev_iou(anchors.reshape(-1, 7), far)[:, 0]
+    best = int(ious.argmax())
+    assert ious.max() < 0.45 and t.labels[best] == 1 and (t.labels > 0).sum() == 1
+    t0 = assign_anchor_targets(anchors, torch.zeros(0, 7), torch.zeros(0, dtype=torch.long), cfg)
+    assert t0.labels.tolist() == [0, 0, 0, 0] and t0.reg_weights.sum() == 0
+
+
+def test_roi_equal_to_gt_gets_iou_one_and_zero_residuals() -> None:
+    gt = torch.tensor([[10.0, 2.0, -1.0, 4.0, 1.7, 1.5, 0.4]])
+    rois = torch.cat([gt, torch.tensor([[30.0, -5.0, -1.0, 4.0, 1.7, 1.5, 0.0]])])
+    cfg = RoiHeadConfig(rois_per_image=8)
+    t = sample_rois(rois, torch.tensor([1, 1]), gt, torch.tensor([1]), cfg, torch.Generator().manual_seed(0))
+    fg = t.iou > 0.55
+    assert t.rois.shape == (8, 7) and fg.sum() == 1  # one fg (without replacement), 7 bg drawn with replacement
+    assert t.iou[fg].item() == pytest.approx(1.0, abs=1e-6)
+    assert t.cls_labels[fg].item() == 1.0 and t.reg_mask[fg].item()
+    assert torch.allclose(t.reg_targets[fg], torch.zeros(1, 7), atol=1e-6)
+    assert (t.cls_labels[~fg] == 0).all() and not t.reg_mask[~fg].any()
+    none = sample_rois(rois, torch.tensor([1, 1]), torch.zeros(0, 7), torch.zeros(0, dtype=torch.long), cfg)
+    assert (none.iou == 0).all() and (none.cls_labels == 0).all() and not none.reg_mask.any()
+
+
+def test_soft_labels_and_flipped_heading_target() -> None:
+    roi = torch.tensor([[5.0, 5.0, -1.0, 4.0, 2.0, 1.5, 0.3]])
+    gt = roi.clone()
+    gt[0, 6] += math.pi  # the same box facing backwards: canonical heading residual 0
+    assert canonical_targets(gt, roi)[0, 6].abs().item() < 1e-6
+    gt2 = roi.clone()
+    gt2[0, 0] += 1.0
+    t = canonical_targets(gt2, roi)
+    d = math.hypot(4, 2)
+    assert t[0, 0].item() == pytest.approx(math.cos(0.3) / d, abs=1e-5)  # rotated into the RoI frame
+    assert t[0, 1].item() == pytest.approx(-math.sin(0.3) / d, abs=1e-5)
+    cfg = RoiHeadConfig(rois_per_image=4)
+    shifted = roi.clone()
+    shifted[0, 0] += 0.8  # IoU 0.6 -> soft label (0.6 - 0.25) / 0.5
+    out = sample_rois(shifted, torch.tensor([1]), roi, torch.tensor([1]), cfg)
+    expected = iou_3d(shifted, roi)[0, 0].item()
+    assert out.iou[0].item() == pytest.approx(expected, abs=1e-6)
+    assert out.cls_labels[0].item() == pytest.approx((expected - 0.25) / 0.5, abs=1e-6)
+
+
+# ------------------------------------------------------------------------------------------------ losses
+
+
+def test_smooth_l1_and_focal_values() -> None:
+    x = torch.tensor([0.05, -0.5, 2.0])
+    assert smooth_l1(x, 1 / 9).tolist() == pytest.approx([0.5 * 0.05**2 * 9, 0.5 - 0.5 / 9, 2.0 - 0.5 / 9])
+    logit = torch.tensor([0.0, 2.0])
+    target = torch.tensor([1.0, 0.0])
+    p = torch.sigmoid(logit)
+    expected = [0.25 * 0.5**2 * math.log(2), 0.75 * p[1].item() ** 2 * -math.log(1 - p[1].item())]
+    assert sigmoid_focal_loss(logit, target).tolist() == pytest.approx(expected, rel=1e-5)
+
+
+def test_rpn_losses_normalisation_and_weights() -> None:
+    cls = torch.zeros(1, 3, 1)
+    labels = torch.tensor([[1, 0, -1]])
+    box = torch.zeros(1, 3, 7)
+    box[0, 0, 0] = 1.0
+    targets = torch.zeros(1, 3, 7)
+    dirs = torch.zeros(1, 3, 2)
+    out = rpn_losses(cls, box, dirs, labels, targets, torch.zeros(1, 3, dtype=torch.long), num_classes=1)
+    focal = 0.25 * 0.25 * math.log(2) + 0.75 * 0.25 * math.log(2)  # positive + negative, ignored anchor weight 0
+    assert out["rpn_cls"].item() == pytest.approx(focal, rel=1e-5)
+    assert out["rpn_loc"].item() == pytest.approx(2.0 * (1.0 - 0.5 / 9), rel=1e-5)
+    assert out["rpn_dir"].item() == pytest.approx(0.2 * math.log(2), rel=1e-5)
+
+
+def test_corner_loss_and_rcnn_losses() -> None:
+    box = torch.tensor([[3.0, 1.0, -1.0, 4.0, 2.0, 1.5, 0.2]])
+    flipped = box.clone()
+    flipped[0, 6] += math.pi
+    assert corner_loss(box, box).item() == 0.0 and corner_loss(box, flipped).item() < 1e-6
+    moved = box.clone()
+    moved[0, 0] += 0.5  # every corner 0.5 m off: smooth-L1 (beta 1) = 0.5 * 0.25
+    assert corner_loss(moved, box).item() == pytest.approx(0.125, abs=1e-5)
+    logits = torch.tensor([0.0, 0.0])
+    deltas = torch.zeros(2, 7)
+    out = rcnn_losses(
+        logits,
+        deltas,
+        box.repeat(2, 1),
+        torch.tensor([1.0, 0.0]),
+        torch.tensor([True, False]),
+        torch.zeros(2, 7),
+        box.repeat(2, 1),
+    )
+    assert out["rcnn_cls"].item() == pytest.approx(math.log(2), rel=1e-5)
+    assert out["rcnn_reg"].item() == 0.0 and out["rcnn_corner"].item() == pytest.approx(0.0, abs=1e-6)
+
+
+# ------------------------------------------------------------------------------------------------ augmentation
+
+
+def test_augmentation_moves_points_and_boxes_together() -> None:
+    pts, boxes = synthetic_scene(3)
+    pts, boxes = pts.numpy(), boxes.numpy()
+
+    def count(p: np.ndarray, b: np.ndarray) -> np.ndarray:  # the sampled points lie on the faces: count with a margin
+        grown = b.copy()
+        grown[:, 3:6] += 0.1
+        return count_points_in_boxes(torch.from_numpy(p), torch.from_numpy(grown)).numpy()
+
+    before = count(pts, boxes)
+    cfg = AugmentConfig(gt_sampling=False)
+    for seed in range(4):
+        p2, b2, names = augment(pts, boxes, ["Car"] * len(boxes), cfg, np.random.default_rng(seed))
+        assert np.array_equal(count(p2, b2), before) and names == ["Car"] * len(boxes)
+        assert not np.allclose(b2, boxes)
+    a = augment(pts, boxes, ["Car"] * 6, cfg, np.random.default_rng(9))
+    b = augment(pts, boxes, ["Car"] * 6, cfg, np.random.default_rng(9))
+    assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+
+
+def _write_frames(root: Path, n: int) -> None:
+    cal = io.Calibration.kitti_like()
+    from detector.boxes import boxes_lidar_to_camera
+
+    ids = []
+    for i in range(n):
+        pts, boxes = synthetic_scene(i, num_cars=3)
+        boxes[:, 0] = torch.tensor([8.0, 16.0, 24.0])
+        boxes[:, 1] = torch.tensor([-6.0, 4.0, -2.0]) + i
+        pts, boxes = synthetic_scene_at(boxes, i)
+        fid = f"{i:06d}"
+        io.write_points(root / "training" / "velodyne" / f"{fid}.bin", pts.numpy())
+        io.write_calib(root / "training" / "calib" / f"{fid}.txt", cal)
+        loc, dims, ry = boxes_lidar_to_camera(boxes.double(), cal)
+        objs = [
+            io.KittiObject("Car", 0.0, 0, 0.0, (0.0, 0.0, 50.0, 50.0), tuple(d.tolist()), tuple(c.tolist()), float(r))
+            for c, d, r in zip(loc, dims, ry, strict=True)
+        ]
+        io.write_label(root / "training" / "label_2" / f"{fid}.txt", objs)
+        ids.append(fid)
+    (root / "ImageSets").mkdir(parents=True, exist_ok=True)
+    (root / "ImageSets" / "train.txt").write_text("\n".join(ids) + "\n")
+    (root / "ImageSets" / "val.txt").write_text("\n".join(ids) + "\n")
+
+
+def synthetic_scene_at(boxes: torch.Tensor, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Ground inside the tiny range plus cars on the given boxes' surfaces."""
+    g = torch.Generator().manual_seed(seed)
+    gx, gy = torch.meshgrid(torch.linspace(1, 31, 90), torch.linspace(-15, 15, 90), indexing="ij")
+    ground = torch.stack([gx.reshape(-1), gy.reshape(-1), torch.full((gx.numel(),), -1.73)], 1)
+    boxes = boxes.clone()
+    boxes[:, 2] = -1.73 + boxes[:, 5] / 2
+    per = 500
+    u = torch.rand(len(boxes), per, 3, generator=g) - 0.5
+    face = torch.randint(0, 3, (len(boxes), per), generator=g)
+    sign = torch.where(torch.rand(len(boxes), per, generator=g) < 0.5, -0.5, 0.5)
+    u.scatter_(2, face[..., None], sign[..., None])
+    local = u * boxes[:, None, 3:6]
+    c, s = torch.cos(boxes[:, 6])[:, None], torch.sin(boxes[:, 6])[:, None]
+    xyz = torch.stack(
+        [
+            c * local[..., 0] - s * local[..., 1] + boxes[:, None, 0],
+            s * local[..., 0] + c * local[..., 1] + boxes[:, None, 1],
+            local[..., 2] + boxes[:, None, 2],
+        ],
+        -1,
+    )
+    pts = torch.cat([ground, xyz.reshape(-1, 3)])
+    return torch.cat([pts, torch.rand(len(pts), 1, generator=g)], 1).float(), boxes
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("tinydata")
+    _write_frames(root, 4)
+    return root
+
+
+def test_gt_database_and_sampling_never_overlap(tiny_data: Path, tmp_path: Path) -> None:
+    from detector.data.kitti import KittiDataset
+
+    db = build_gt_database(KittiDataset(tiny_data, "train"), ("Car",), tmp_path / "db", progress=False)
+    assert len(db.entries["Car"]) == 12
+    db = GtDatabase.load(tmp_path / "db")
+    frame = KittiDataset(tiny_data, "train").frame("000000")
+    gt = frame.gt()
+    cfg = AugmentConfig(sample_groups=(("Car", 8),))
+    pts, boxes, names = gt_sample(frame.points, gt.boxes, list(gt.names), db, cfg, np.random.default_rng(0), "000000")
+    assert len(boxes) > len(gt.boxes) and names.count("Car") == len(boxes)
+    from detector.boxes import iou_bev
+
+    ov = iou_bev(torch.from_numpy(boxes), torch.from_numpy(boxes)).numpy()
+    np.fill_diagonal(ov, 0)
+    assert ov.max() == 0  # pasted objects collide with nothing
+    counts = count_points_in_boxes(torch.from_numpy(pts), torch.from_numpy(boxes)).numpy()
+    assert (counts[len(gt.boxes) :] >= 5).all()
+
+
+# ------------------------------------------------------------------------------------------------ gradients
+
+
+def _steps(cfg, n: int = 2) -> dict:
+    torch.manual_seed(0)
+    model = PopRcnn(cfg).train()
+    pts, boxes = synthetic_scene()
+    batch = PointBatch.collate([pts])
+    gt = GroundTruth((boxes,), (torch.ones(len(boxes), dtype=torch.long),))
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    for _ in range(n):
+        out = model(batch, targets=gt, generator=torch.Generator().manual_seed(0))
+        opt.zero_grad()
+        out.losses["total"].backward()
+        missing = [name for name, p in model.named_parameters() if p.grad is None or not torch.any(p.grad != 0)]
+        opt.step()
+    return {"losses": out.losses, "missing": missing}
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_every_preset_trains_two_steps(name: str) -> None:
+    cfg = preset(name)
+    cfg = replace(
+        cfg,
+        rpn=replace(cfg.rpn, nms_train=NmsConfig(512, 16, 0.8)),
+        head=replace(cfg.head, rois_per_image=8, add_gt_as_proposals=True),
+    )
+    res = _steps(cfg)
+    assert all(torch.isfinite(v) for v in res["losses"].values())
+    assert res["missing"] == [], res["missing"][:5]
+
+
+# ------------------------------------------------------------------------------------------------ the loop
+
+
+def _tc(iters: int, **kw: object) -> TrainConfig:
+    aug = AugmentConfig(gt_sampling=False, flip=False, rotation=0.0, scaling=(1.0, 1.0))
+    return TrainConfig(**{"iters": iters, "batch_size": 2, "lr": 0.01, "checkpoint_every": 1, "augment": aug, **kw})
+
+
+@pytest.mark.slow
+def test_tiny_model_overfits_four_frames(tiny_data: Path, tmp_path: Path) -> None:
+    cfg = tiny_config()
+    model = train(cfg, tiny_data, tmp_path / "run", _tc(200, checkpoint_every=100), progress=False)
+    log = np.genfromtxt(tmp_path / "run" / "train_log.csv", delimiter=",", names=True)
+    first, last = log["total"][:5].mean(), log["total"][-10:].mean()
+    assert last <= 0.1 * first, (first, last)
+    from detector.data.kitti import KittiDataset
+
+    hits = total = 0
+    for frame in KittiDataset(tiny_data, "train"):
+        gt = torch.from_numpy(frame.gt().boxes)
+        det = model.detect(frame.points).detections
+        total += len(gt)
+        if len(det):
+            hits += (
+                int((iou_3d(gt, det.boxes[det.scores > 0.3]).max(dim=1).values >= 0.5).sum())
+                if (det.scores > 0.3).any()
+                else 0
+            )
+    assert hits >= 0.9 * total, (hits, total)
+
+
+def test_resume_reproduces_the_uninterrupted_run(tiny_data: Path, tmp_path: Path) -> None:
+    cfg = tiny_config()
+    tc = replace(_tc(4), augment=AugmentConfig(gt_sampling=False))  # with random flip / rotation / scaling
+    straight = train(cfg, tiny_data, tmp_path / "a", tc, progress=False)
+    train(cfg, tiny_data, tmp_path / "b", tc, progress=False, stop_after=2)
+    resumed = train(cfg, tiny_data, tmp_path / "b", tc, resume=True, progress=False)
+    for (k, p), q in zip(straight.state_dict().items(), resumed.state_dict().values(), strict=True):
+        assert torch.equal(p, q), k
+    a = np.genfromtxt(tmp_path / "a" / "train_log.csv", delimiter=",", names=True)
+    b = np.genfromtxt(tmp_path / "b" / "train_log.csv", delimiter=",", names=True)
+    assert np.array_equal(a["total"], b["total"]) and len(b) == 4
+    final = load_checkpoint(tmp_path / "a" / "model.safetensors")
+    assert all(
+        torch.equal(p, q) for p, q in zip(final.state_dict().values(), straight.state_dict().values(), strict=True)
+    )
+
+
+def test_train_cli_bad_arguments(tiny_data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    for argv, msg in (
+        (["--data", str(tiny_data), "--out", str(tmp_path / "r"), "--preset", "nope"], "unknown preset"),
+        (["--data", str(tmp_path / "missing"), "--out", str(tmp_path / "r"), "--no-gt-sampling"], "not a KITTI"),
+        (["--data", str(tiny_data), "--out", str(tmp_path / "r"), "--batch-size", "0"], "must be positive"),
+        (["--data", str(tiny_data), "--out", str(tmp_path / "r")], "no GT database"),
+        (
+            ["--data", str(tiny_data), "--out", str(tmp_path / "r2"), "--resume", "--no-gt-sampling"],
+            "nothing to resume",
+        ),
+    ):
+        assert train_main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and msg in err[0], (argv, err)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_torchrun_two_processes_match_gradient_accumulation(tiny_data: Path, tmp_path: Path) -> None:
+    cfg = tiny_config()
+    (tmp_path / "cfg.json").write_text(cfg.to_json())
+    tc = replace(_tc(2), batch_size=1, lr=0.003)
+    (tmp_path / "tc.json").write_text(json.dumps({"iters": 2, "batch_size": 1, "lr": 0.003}))
+    worker = Path(__file__).parent / "ddp_worker.py"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nproc_per_node=2",
+        "--master_addr=127.0.0.1",
+        f"--master_port={_free_port()}",
+        str(worker),
+        str(tiny_data),
+        str(tmp_path / "run"),
+        str(tmp_path),
+    ]
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    from safetensors.torch import load_file
+
+    p0, p1 = load_file(str(tmp_path / "rank0.safetensors")), load_file(str(tmp_path / "rank1.safetensors"))
+    # reference: one process accumulating the gradients of both ranks' micro-batches, averaged as DDP does
+    from detector.train.data import TrainDataset
+    from detector.train.loop import Dist, _batches, _optimizer
+
+    torch.manual_seed(tc.seed)
+    ref = PopRcnn(cfg).train()
+    opt, sched = _optimizer(ref, tc, 2)
+    ds = TrainDataset(tiny_data, "train", cfg, tc.augment, tc.seed)
+    gens = [torch.Generator().manual_seed(tc.seed * 7919 + r) for r in range(2)]
+    streams = [_batches(ds, tc, Dist(r, 2), 0, 0) for r in range(2)]
+    for _ in range(2):
+        opt.zero_grad()
+        for r in range(2):
+            batch, gt = next(streams[r])
+            loss = ref(batch, targets=gt, generator=gens[r]).losses["total"] / 2
+            loss.backward()
+        torch.nn.utils.clip_grad_norm_(ref.parameters(), tc.grad_clip)
+        opt.step()
+        sched.step()
+    for name, p in ref.named_parameters():
+        assert torch.equal(p0[name], p1[name]), name
+        assert torch.allclose(p0[name], p.detach(), atol=1e-5, rtol=1e-4), name

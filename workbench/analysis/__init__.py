@@ -1,0 +1,40 @@
+"""Evaluation and analysis of detections (definitions: `../shared/reference/EVALUATION.md`).
+
+============================  ==============================================================================
+module                        content
+============================  ==============================================================================
+``matching``                  columnar inputs (:class:`ObjectTable`, :class:`EvalInputs`, :func:`build_inputs`),
+                              within-frame pairs and exact IoU, the vectorised greedy matcher, Hungarian,
+                              one-frame TP/FP/FN status (:func:`match_frame`)
+``kitti_ap``                  official KITTI AP: R40/R11, 2D/BEV/3D, AOS, Easy/Moderate/Hard (§1)
+``waymo_ap``                  Waymo-style AP/APH by LEVEL_1/2, type and range (§2)
+``breakdown``                 the tidy results table, ``metrics.csv``, recall vs points, the paper layouts
+``paper``                     the POP-RCNN paper's published numbers (a different dataset; labelled as such)
+``plots``                     report figures (matplotlib imported lazily)
+============================  ==============================================================================
+
+Typical use::
+
+    inputs = build_inputs(records)                 # FrameRecord(frame_id, gt lines, prediction lines, calib, points)
+    table = metrics_table(evaluate_kitti(inputs), evaluate_waymo(inputs))
+"""
+
+from workbench.analysis.breakdown import metrics_table, recall_by_points, write_metrics_csv
+from workbench.analysis.kitti_ap import KittiResult, evaluate_kitti
+from workbench.analysis.matching import EvalInputs, FrameRecord, ObjectTable, build_inputs, match_frame
+from workbench.analysis.waymo_ap import WaymoResult, evaluate_waymo
+
+__all__ = [
+    "EvalInputs",
+    "FrameRecord",
+    "KittiResult",
+    "ObjectTable",
+    "WaymoResult",
+    "build_inputs",
+    "evaluate_kitti",
+    "evaluate_waymo",
+    "match_frame",
+    "metrics_table",
+    "recall_by_points",
+    "write_metrics_csv",
+]

@@ -1,0 +1,582 @@
+"""``python -m workbench.evaluate``: score a split's predictions with KITTI AP and Waymo-style AP/APH, and report.
+
+Usage::
+
+    python -m workbench.evaluate --data DATASET_DIR --split val --predictions PRED_DIR --out OUT_DIR
+
+``PRED_DIR`` holds one KITTI-format result file per frame (``<id>.txt``, 16 fields with the score last, as OpenPCDet's
+``--save_to_file`` writes); a frame without a file counts as a frame without detections and is listed in the report.
+``OUT_DIR`` receives ``metrics.csv`` (columns ``metric, category, difficulty, range, iou, value, num_gt``),
+``report.md`` (tables laid out like the POP-RCNN paper's Tables I-IV and its KITTI val table, with the published rows
+beside ours, labelled as numbers from a different dataset) and three figures (``ap_vs_range.png``,
+``pr_curves.png``, ``recall_vs_points.png``). Definitions: `../shared/reference/EVALUATION.md` §1 (KITTI) and §2
+(Waymo); implementations in :mod:`workbench.analysis`.
+
+Everything is read and computed before anything is written, and every file is written atomically: bad input gives
+one line on stderr, exit status 2, and no output. Without ``--predictions`` the detector runs over the split
+(``--checkpoint``, ``--preset``, or by default the demo model in ``assets/models``) and writes its KITTI result files
+(with scores, the 2D box projected through ``P2``) to ``OUT_DIR/predictions`` first, so other tools can read them;
+:func:`predict_split` runs any ``predict(frame) -> list[KittiObject]`` and :func:`detections_to_kitti` turns LiDAR
+boxes + scores into such lines. ``torchrun --nproc_per_node=N -m workbench.evaluate ...`` shards the inference: every
+rank predicts its share of the frames and rank 0 scores the whole split.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal
+
+import numpy as np
+import torch
+
+from detector.boxes import boxes_lidar_to_camera, corners
+from detector.cli import ArgumentParser, UsageError, parse, run_guarded
+from detector.data.io import Calibration, KittiObject, LabelError, atomic_write, write_label
+from detector.data.kitti import KittiDataset, KittiFrame
+from workbench.analysis.matching import EvalInputs, FrameRecord, build_inputs
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+    from workbench.analysis.kitti_ap import KittiResult
+    from workbench.analysis.waymo_ap import WaymoResult
+
+__all__ = [
+    "DEFAULT_IMAGE_SIZE",
+    "Evaluation",
+    "Predictor",
+    "detections_to_kitti",
+    "evaluate_split",
+    "load_predictions",
+    "main",
+    "predict_split",
+    "project_boxes_to_image",
+    "read_predictions",
+    "write_outputs",
+]
+
+#: (width, height) in pixels of a KITTI colour image (frames vary by a few pixels; 1242 x 375 is the common size).
+DEFAULT_IMAGE_SIZE = (1242, 375)
+Predictor = Callable[[KittiFrame], Sequence[KittiObject]]
+PROG = "python -m workbench.evaluate"
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Predictions on disk
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def read_predictions(path: str | Path) -> list[KittiObject]:
+    """Read one KITTI result file: 16 fields per line, the score last; blank lines skipped.
+
+    Unlike :func:`detector.data.io.read_label` this accepts the ``-1`` truncation/occlusion that detectors write
+    (OpenPCDet writes ``Car -1 -1 alpha ...``); those fields are not used for detections.
+
+    Raises:
+        LabelError: a line without a score, with a wrong field count or a non-numeric / non-finite value
+            (the message names ``file:line``).
+    """
+    path = Path(path)
+    out = []
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise LabelError(f"{path}: not a text file (expected KITTI result lines)") from None
+    for lineno, line in enumerate(text.splitlines(), start=1):
+        fields = line.split()
+        if not fields:
+            continue
+        where = f"{path}:{lineno}"
+        if len(fields) == 15:
+            raise LabelError(f"{where}: prediction has no score (KITTI result lines need 16 fields, got 15)")
+        if len(fields) != 16:
+            raise LabelError(f"{where}: expected 16 fields (type, 14 numbers, score), got {len(fields)}")
+        try:
+            nums = [float(v) for v in fields[1:]]
+        except ValueError:
+            bad = next(v for v in fields[1:] if not _is_number(v))
+            raise LabelError(f"{where}: field {bad!r} is not a number") from None
+        if not all(math.isfinite(v) for v in nums):
+            raise LabelError(f"{where}: non-finite value in prediction line")
+        out.append(
+            KittiObject(
+                type=fields[0],
+                truncated=nums[0],
+                occluded=int(nums[1]),
+                alpha=nums[2],
+                bbox=(nums[3], nums[4], nums[5], nums[6]),
+                dimensions=(nums[7], nums[8], nums[9]),
+                location=(nums[10], nums[11], nums[12]),
+                rotation_y=nums[13],
+                score=nums[14],
+            )
+        )
+    return out
+
+
+def _is_number(v: str) -> bool:
+    try:
+        float(v)
+    except ValueError:
+        return False
+    return True
+
+
+def load_predictions(pred_dir: str | Path, ids: Sequence[str]) -> tuple[dict[str, list[KittiObject]], list[str], int]:
+    """Read ``<id>.txt`` for every id: ``(predictions by id, ids without a file, files for other ids)``.
+
+    Raises:
+        UsageError: the folder does not exist, or holds no file for any of the ids.
+        LabelError: a malformed file.
+    """
+    pred_dir = Path(pred_dir)
+    if not pred_dir.is_dir():
+        raise UsageError(f"{pred_dir}: no such predictions folder")
+    wanted = set(ids)
+    others = sum(1 for p in pred_dir.glob("*.txt") if p.stem not in wanted)
+    preds: dict[str, list[KittiObject]] = {}
+    missing = []
+    for frame_id in ids:
+        p = pred_dir / f"{frame_id}.txt"
+        if p.is_file():
+            preds[frame_id] = read_predictions(p)
+        else:
+            preds[frame_id] = []
+            missing.append(frame_id)
+    if ids and len(missing) == len(ids):
+        raise UsageError(f"{pred_dir}: no prediction file for any of the {len(ids)} frames (expected <id>.txt files)")
+    return preds, missing, others
+
+
+def project_boxes_to_image(
+    boxes_lidar: np.ndarray,
+    calib: Calibration,
+    image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE,
+    min_depth: float = 0.1,
+) -> np.ndarray:
+    """2D boxes (left, top, right, bottom) of LiDAR boxes projected through ``P2``, clipped to the image.
+
+    The 12 edges of each box are clipped to the plane ``z_cam = min_depth`` first, so a box reaching behind the camera
+    gets the 2D extent of its visible part; a box entirely behind gets the empty box ``(0, 0, 0, 0)`` (height 0: the
+    KITTI evaluation ignores it at every difficulty). Coordinates are clipped to ``[0, width - 1] x [0, height - 1]``
+    as in OpenPCDet (EVALUATION.md §1.1).
+
+    Shape:
+        boxes_lidar (N, 7) -> (N, 4) float64.
+    """
+    b = np.asarray(boxes_lidar, np.float64).reshape(-1, 7)
+    n = len(b)
+    if n == 0:
+        return np.zeros((0, 4))
+    cs = corners(torch.from_numpy(b)).numpy().reshape(-1, 3)
+    rect = calib.lidar_to_rect(cs).reshape(n, 8, 3)
+    edges = np.array([(0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4), (0, 4), (1, 5), (2, 6), (3, 7)])
+    p, q = rect[:, edges[:, 0]], rect[:, edges[:, 1]]  # (N, 12, 3)
+    zp, zq = p[..., 2:3], q[..., 2:3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (min_depth - zp) / (zq - zp)
+    cut = p + np.clip(np.nan_to_num(t), 0.0, 1.0) * (q - p)
+    crosses = (zp < min_depth) != (zq < min_depth)
+    pts = np.concatenate([rect, np.where(crosses, cut, np.nan)], axis=1)  # corners + crossings (N, 20, 3)
+    front = pts[..., 2] >= min_depth - 1e-9
+    uv, _ = calib.rect_to_image(np.where(front[..., None], pts, np.nan).reshape(-1, 3))
+    uv = uv.reshape(n, -1, 2)
+    w, h = image_size
+    out = np.zeros((n, 4))
+    any_front = front.any(axis=1)
+    if any_front.any():
+        u, v = uv[any_front, :, 0], uv[any_front, :, 1]
+        out[any_front] = np.stack(
+            [np.nanmin(u, axis=1), np.nanmin(v, axis=1), np.nanmax(u, axis=1), np.nanmax(v, axis=1)], axis=1
+        )
+    out[:, [0, 2]] = np.clip(out[:, [0, 2]], 0, w - 1)
+    out[:, [1, 3]] = np.clip(out[:, [1, 3]], 0, h - 1)
+    out[~any_front] = 0.0
+    return out
+
+
+def detections_to_kitti(
+    boxes_lidar: np.ndarray,
+    scores: np.ndarray,
+    names: Sequence[str],
+    calib: Calibration,
+    image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE,
+) -> list[KittiObject]:
+    """KITTI result lines for LiDAR detections (the writer behind :func:`predict_split`).
+
+    Camera location, size and ``rotation_y`` come from :func:`detector.boxes.boxes_lidar_to_camera` (exact through
+    the calibration); the 2D box from :func:`project_boxes_to_image`; ``alpha = rotation_y - atan2(x, z)`` of the box
+    centre in the rectified camera frame, wrapped to [-pi, pi) (OpenPCDet's ``-atan2(-y, x) + ry`` in LiDAR
+    coordinates is the same up to the small calibration rotations). Truncation and occlusion are written as 0 (they
+    are not used for detections; this project's label reader rejects the ``-1`` some tools write).
+
+    Shape:
+        boxes_lidar (N, 7), scores (N,), names N strings.
+    """
+    b = np.asarray(boxes_lidar, np.float64).reshape(-1, 7)
+    s = np.asarray(scores, np.float64).reshape(-1)
+    if not (len(b) == len(s) == len(names)):
+        raise ValueError(f"boxes ({len(b)}), scores ({len(s)}) and names ({len(names)}) must have the same length")
+    if len(b) == 0:
+        return []
+    loc, dims, ry = (t.numpy() for t in boxes_lidar_to_camera(torch.from_numpy(b), calib))
+    bbox = project_boxes_to_image(b, calib, image_size)
+    alpha = ry - np.arctan2(loc[:, 0], loc[:, 2])
+    alpha = np.mod(alpha + math.pi, 2 * math.pi) - math.pi
+    return [
+        KittiObject(
+            type=str(names[i]),
+            truncated=0.0,
+            occluded=0,
+            alpha=float(alpha[i]),
+            bbox=tuple(float(v) for v in bbox[i]),
+            dimensions=tuple(float(v) for v in dims[i]),
+            location=tuple(float(v) for v in loc[i]),
+            rotation_y=float(ry[i]),
+            score=float(s[i]),
+        )
+        for i in range(len(b))
+    ]
+
+
+def predict_split(
+    dataset: KittiDataset,
+    ids: Sequence[str],
+    predict: Predictor,
+    *,
+    out_dir: str | Path | None = None,
+    progress: bool = True,
+) -> dict[str, list[KittiObject]]:
+    """Run ``predict`` over the frames and (optionally) write one KITTI result file per frame to ``out_dir``.
+
+    ``predict`` takes a :class:`detector.data.kitti.KittiFrame` and returns result lines, e.g. built with
+    :func:`detections_to_kitti` from the detector's LiDAR boxes. Every line must carry a score.
+    """
+    from tqdm.auto import tqdm
+
+    out = {}
+    for frame_id in tqdm(ids, desc="predict", disable=None if progress else True, unit="frame"):
+        objs = list(predict(dataset.frame(frame_id)))
+        if any(o.score is None for o in objs):
+            raise ValueError(f"frame {frame_id}: the predictor returned a line without a score")
+        if out_dir is not None:
+            write_label(Path(out_dir) / f"{frame_id}.txt", objs)
+        out[frame_id] = objs
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Evaluation
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class Evaluation:
+    """Everything the report is made of."""
+
+    inputs: EvalInputs
+    kitti: KittiResult
+    waymo: WaymoResult
+    table: pd.DataFrame
+    """Tidy :func:`workbench.analysis.breakdown.metrics_table` (2D rows included; ``metrics.csv`` drops them)."""
+    info: dict[str, Any] = field(default_factory=dict)
+    """Run facts for the report (dataset, split, missing prediction files, ...)."""
+
+
+def _records(dataset: KittiDataset, ids: Sequence[str], preds: dict[str, list[KittiObject]]) -> Iterator[FrameRecord]:
+    for frame_id in ids:
+        frame = dataset.frame(frame_id)
+        if frame.objects is None:
+            raise LabelError(f"{dataset.label_dir / (frame_id + '.txt')}: frame {frame_id} has no label file")
+        if frame.calib is None:
+            raise LabelError(f"{dataset.calib_dir / (frame_id + '.txt')}: frame {frame_id} has no calibration file")
+        yield FrameRecord(frame_id, frame.objects, preds.get(frame_id, []), frame.calib, frame.points)
+
+
+def evaluate_split(
+    dataset: KittiDataset,
+    ids: Sequence[str],
+    predictions: dict[str, list[KittiObject]],
+    *,
+    range_mode: Literal["3d", "bev"] = "3d",
+    progress: bool = True,
+    info: dict[str, Any] | None = None,
+) -> Evaluation:
+    """Load ground truth and points of the frames, then compute every KITTI and Waymo-style cell."""
+    from workbench.analysis.breakdown import metrics_table
+    from workbench.analysis.kitti_ap import evaluate_kitti
+    from workbench.analysis.waymo_ap import evaluate_waymo
+
+    inputs = build_inputs(_records(dataset, ids, predictions), progress=progress, total=len(ids))
+    kitti = evaluate_kitti(inputs, metrics=("bbox", "bev", "3d"), progress=progress)
+    waymo = evaluate_waymo(inputs, range_mode=range_mode, progress=progress)
+    table = metrics_table(kitti, waymo, include_2d=True)
+    return Evaluation(inputs, kitti, waymo, table, dict(info or {}))
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Report
+# ----------------------------------------------------------------------------------------------------------------------
+
+_NOTE = (
+    "> **Published numbers are not ours.** Rows marked *published* are copied from the POP-RCNN paper: measured on "
+    "the Waymo Open Dataset validation split (Tables I-IV) and on KITTI val (Table V) with the official tools. This "
+    "run uses a different dataset, labels and a re-implemented protocol; the rows sit side by side for orientation "
+    "only and cannot be compared as equals.\n>\n"
+    "> † marks a cell resting on fewer than 41 ground-truth boxes: KITTI R40 is biased low there by construction "
+    "(a perfect detector scores (n - 1)/40, EVALUATION.md §1.5) and any AP is noisy."
+)
+
+
+def _report(ev: Evaluation) -> str:
+    from workbench.analysis.breakdown import (
+        kitti_summary_table,
+        table_i,
+        table_kitti_val,
+        table_range,
+        to_markdown,
+        waymo_summary_table,
+    )
+    from workbench.analysis.paper import published_table
+
+    info = ev.info
+    ours = ev.table
+    pub = published_table()
+    inputs = ev.inputs
+    gt_names = inputs.gt.name.astype(str)
+    counts = {n: int((gt_names == n).sum()) for n in dict.fromkeys(sorted(gt_names.tolist()))}
+    missing = [str(m) for m in info.get("missing", [])]
+    lines = [
+        "# Evaluation report",
+        "",
+        f"- Dataset: `{info.get('data')}`, split `{info.get('split')}`: {inputs.num_frames} frames evaluated"
+        + (f" (of {info['split_frames']})" if info.get("split_frames") != inputs.num_frames else ""),
+        f"- Predictions: `{info.get('predictions')}`: {len(inputs.pred)} lines"
+        + (f"; {info.get('others')} files for frames outside the evaluated set ignored" if info.get("others") else ""),
+        f"- Frames without a prediction file (scored as no detections): {len(missing)}"
+        + (": " + ", ".join(missing[:20]) + (" ..." if len(missing) > 20 else "") if missing else ""),
+        "- Ground truth lines: " + ", ".join(f"{k} {v}" for k, v in counts.items()),
+        f"- Waymo-style range: centre distance `{info.get('range_mode')}` "
+        "(`3d` = official Hypot3, `bev` = hypot(x, y)); Vehicle = KITTI Car",
+        "",
+        _NOTE,
+        "",
+        "## Waymo-style by object type (layout of the paper's Table I)",
+        "",
+        to_markdown(table_i(ours, pub)),
+        "",
+    ]
+    for cat, no in (("Car", "II"), ("Pedestrian", "III"), ("Cyclist", "IV")):
+        name = "Vehicle (Car)" if cat == "Car" else cat
+        lines += [
+            f"## {name} by range, mAP/mAPH (layout of Table {no})",
+            "",
+            to_markdown(table_range(ours, pub, cat)),
+            "",
+        ]
+    lines += [
+        "## KITTI 3D AP R40, IoU 0.7 Car / 0.5 Cyclist (layout of the KITTI val table)",
+        "",
+        to_markdown(table_kitti_val(ours, pub)),
+        "",
+        "## All KITTI metrics of this run",
+        "",
+        "R40 and R11, 2D (bbox, with DontCare regions), AOS (when the predictions carry alpha), BEV and 3D; IoU set "
+        "`strict` = 0.7/0.5/0.5, `loose` = 0.5/0.25/0.25 for BEV/3D (the 2D loose set is the official 0.7/0.5/0.5).",
+        "",
+        to_markdown(kitti_summary_table(ours)),
+        "",
+        "## All Waymo-style metrics of this run (AP/APH, number of ground-truth boxes)",
+        "",
+        to_markdown(waymo_summary_table(ours)),
+        "",
+        "## Figures",
+        "",
+        "![AP vs range](ap_vs_range.png)",
+        "",
+        "![Precision-recall curves](pr_curves.png)",
+        "",
+        "![Recall vs points in box](recall_vs_points.png)",
+        "",
+        "## Protocol",
+        "",
+        "- KITTI: the official `eval.py` algorithm (clean_data, 41 thresholds, Van/Person_sitting ignored, min-height "
+        "rule on detections, DontCare for the 2D metric), IoU exact in the camera frame; see "
+        "`workbench/analysis/kitti_ap.py`.",
+        "- Waymo-style: ground truth with 0 points dropped, <= 5 points LEVEL_2; Hungarian matching on 3D IoU >= "
+        "0.7/0.5/0.5 per range shard (predictions by their own centre); 101 score cutoffs; APH weight "
+        "1 - |d heading|/pi; see `workbench/analysis/waymo_ap.py`.",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def write_outputs(ev: Evaluation, out_dir: str | Path, *, figures: bool = True) -> list[Path]:
+    """Render everything in memory, then write ``metrics.csv``, ``report.md`` and the PNGs atomically."""
+    import io
+
+    from workbench.analysis.breakdown import recall_by_points, write_metrics_csv
+    from workbench.analysis.paper import published_table
+
+    out_dir = Path(out_dir)
+    report = _report(ev)
+    pngs: dict[str, bytes] = {}
+    if figures:
+        from workbench.analysis.plots import plot_ap_vs_range, plot_pr_curves, plot_recall_vs_points
+
+        for name, fig in (
+            ("ap_vs_range.png", plot_ap_vs_range(ev.table, published_table())),
+            ("pr_curves.png", plot_pr_curves(ev.kitti, ev.waymo)),
+            ("recall_vs_points.png", plot_recall_vs_points(recall_by_points(ev.waymo))),
+        ):
+            buf = io.BytesIO()
+            fig.savefig(buf, format="png", dpi=110)
+            pngs[name] = buf.getvalue()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = [out_dir / "metrics.csv", out_dir / "report.md"]
+    write_metrics_csv(ev.table, written[0])
+    with atomic_write(written[1], "w") as f:
+        f.write(report)
+    for name, data in pngs.items():
+        with atomic_write(out_dir / name, "wb") as f:
+            f.write(data)
+        written.append(out_dir / name)
+    return written
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# CLI
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def _parser() -> ArgumentParser:
+    p = ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", required=True, help="KITTI-layout dataset folder (holding training/ and ImageSets/)")
+    p.add_argument("--split", default="val", help="ImageSets split name, or 'all' (default: val)")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--predictions", help="folder of KITTI result files <id>.txt (16 fields, score last)")
+    src.add_argument("--checkpoint", help="run the detector from this checkpoint (default: the demo model)")
+    src.add_argument("--preset", help="run the detector with a named preset (untrained weights)")
+    p.add_argument("--device", default="cpu", help="device for the detector (cpu or cuda)")
+    p.add_argument("--out", required=True, help="output folder for metrics.csv, report.md and the figures")
+    p.add_argument("--ids", help="evaluate only these frame ids (comma-separated; must be in the split)")
+    p.add_argument("--frames-limit", type=int, help="evaluate only the first N frames of the split")
+    p.add_argument(
+        "--range-mode",
+        choices=("3d", "bev"),
+        default="3d",
+        help="centre distance for the Waymo range buckets: 3d (official Hypot3, default) or bev",
+    )
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the exit status."""
+    args = parse(_parser(), argv)
+
+    def body() -> int:
+        if args.frames_limit is not None and args.frames_limit < 1:
+            raise UsageError(f"--frames-limit must be >= 1, got {args.frames_limit}")
+        out = Path(args.out)
+        if out.exists() and not out.is_dir():
+            raise UsageError(f"{out}: --out exists and is not a folder")
+        dataset = KittiDataset(args.data, args.split)
+        ids = list(dataset.ids)
+        split_frames = len(ids)
+        if args.ids:
+            wanted = list(dict.fromkeys(i.strip() for i in args.ids.split(",") if i.strip()))
+            unknown = [i for i in wanted if i not in set(ids)]
+            if unknown:
+                raise UsageError(f"--ids: {', '.join(unknown[:5])} not in split {args.split!r}")
+            ids = wanted
+        if args.frames_limit is not None:
+            ids = ids[: args.frames_limit]
+        if not ids:
+            raise UsageError(f"split {args.split!r} of {args.data} has no frames")
+        pred_dir = args.predictions
+        if pred_dir is None:
+            pred_dir = out / "predictions"
+            if not _run_detector(args, dataset, ids, pred_dir):
+                return 0  # a non-zero rank of a sharded run: rank 0 scores
+        preds, missing, others = load_predictions(pred_dir, ids)
+        if missing:
+            print(
+                f"{PROG}: warning: {len(missing)} of {len(ids)} frames have no prediction file "
+                "(scored as no detections; listed in report.md)",
+                file=sys.stderr,
+            )
+        info = {
+            "data": args.data,
+            "split": args.split,
+            "split_frames": split_frames,
+            "predictions": str(pred_dir),
+            "missing": missing,
+            "others": others,
+            "range_mode": args.range_mode,
+        }
+        ev = evaluate_split(dataset, ids, preds, range_mode=args.range_mode, progress=not args.quiet, info=info)
+        written = write_outputs(ev, out, figures=not args.no_figures)
+        print(f"wrote {', '.join(str(p) for p in written)}")
+        _print_headline(ev)
+        return 0
+
+    return run_guarded(PROG, body)
+
+
+def _run_detector(args: Any, dataset: KittiDataset, ids: Sequence[str], pred_dir: Path) -> bool:
+    """Run the detector over ``ids``, writing one result file per frame to ``pred_dir``; True on the scoring rank.
+
+    Under ``torchrun`` (WORLD_SIZE > 1) every rank predicts its shard ``ids[rank::world]`` and rank 0 scores once all
+    ranks are done (gloo barrier; the result files are the gathered output).
+    """
+    import os
+
+    import torch
+
+    from workbench.inspect import DEMO_CHECKPOINT, resolve_model
+
+    if args.checkpoint is None and args.preset is None and not DEMO_CHECKPOINT.is_file():
+        raise UsageError("give --predictions, --checkpoint or --preset (there is no demo model in assets/models yet)")
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    if world > 1 and not torch.distributed.is_initialized():
+        torch.distributed.init_process_group("gloo")
+    model, warning = resolve_model(args.checkpoint, args.preset, args.device)
+    if warning and rank == 0:
+        print(f"{PROG}: warning: {warning}", file=sys.stderr)
+    names = model.cfg.class_names
+    pred_dir.mkdir(parents=True, exist_ok=True)
+
+    def predict(frame: Any) -> list[KittiObject]:
+        if frame.calib is None:
+            raise LabelError(f"frame {frame.frame_id}: no calibration file; predictions need one for the 2D box")
+        det = model.detect(frame.points).detections
+        labels = [names[int(k) - 1] for k in det.labels.tolist()]
+        return detections_to_kitti(det.boxes.cpu().numpy(), det.scores.cpu().numpy(), labels, frame.calib)
+
+    predict_split(dataset, list(ids)[rank::world], predict, out_dir=pred_dir, progress=not args.quiet and rank == 0)
+    if world > 1:
+        torch.distributed.barrier()
+        if rank != 0:
+            torch.distributed.destroy_process_group()
+            return False
+    return True
+
+
+def _print_headline(ev: Evaluation) -> None:
+    t = ev.table
+    sel = t[(t["metric"].isin(["kitti_3d_r40", "waymo_ap", "waymo_aph"])) & (t["range"] == "all")]
+    sel = sel[(sel["difficulty"].isin(["Moderate", "LEVEL_1", "LEVEL_2"])) & (sel["overlap_set"] != "loose")]
+    for row in sel.itertuples(index=False):
+        flag = " (< 41 gt)" if row.low_gt else ""
+        print(f"{row.metric:<13} {row.category:<10} {row.difficulty:<8} {row.value:6.2f}  n={row.num_gt}{flag}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
