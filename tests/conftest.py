@@ -104,7 +104,7 @@ def tiny_config(**head_changes: object):
     return replace(
         cfg,
         name="tiny",
-        voxel=VoxelConfig((0.0, -16.0, -3.0, 32.0, 16.0, 1.0), (0.1, 0.1, 0.1), 5, 20000, 20000),
+        voxel=VoxelConfig((0.0, -16.0, -3.0, 32.0, 16.0, 1.0), (0.1, 0.1, 0.1), 5, 40000, 40000),
         backbone=replace(cfg.backbone, channels=(4, 8, 16, 16), out_channels=16, bn_momentum=0.1),
         bev=BevConfig(layer_nums=(1, 1), num_filters=(16, 32), num_upsample_filters=(16, 16), bn_momentum=0.1),
         rpn=replace(cfg.rpn, nms_train=NmsConfig(512, 32, 0.8), nms_test=NmsConfig(512, 16, 0.7)),
@@ -114,3 +114,11 @@ def tiny_config(**head_changes: object):
             cfg.head, shared_fc=(32, 32), cls_fc=(32,), reg_fc=(32,), rois_per_image=16, dropout=0.0, **head_changes
         ),
     )
+
+
+@pytest.fixture(scope="session")
+def sim_frame():
+    """Frame 0 of the simulator's KITTI preset (seed 0): a full ray-cast street scene with labels."""
+    from detector.data.sim import dataset_preset, simulate_frame
+
+    return simulate_frame(dataset_preset("kitti"), seed=0, index=0)

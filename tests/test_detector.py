@@ -158,8 +158,8 @@ def test_density_features_formulas() -> None:
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))
-def test_every_preset_returns_a_complete_trace(name: str, scene) -> None:
-    points, _ = scene
+def test_every_preset_returns_a_complete_trace(name: str, sim_frame) -> None:
+    points = torch.from_numpy(sim_frame.points)
     cfg = few_rois(preset(name))
     torch.manual_seed(0)
     model = PopRcnn(cfg).eval()

@@ -34,23 +34,13 @@ def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def kitti_frame(tmp_path_factory: pytest.TempPathFactory, scene) -> Path:
-    """The synthetic scene stored as a KITTI-layout frame with labels and calibration."""
-    from detector.boxes import boxes_lidar_to_camera
+def kitti_frame(tmp_path_factory: pytest.TempPathFactory, sim_frame) -> Path:
+    """A simulated frame written in KITTI layout (points, labels, calibration, side file)."""
+    from detector.data.sim.dataset import write_frame
 
-    points, boxes = scene
     root = tmp_path_factory.mktemp("kitti")
-    cal = io.Calibration.kitti_like()
-    frame = root / "training" / "velodyne" / "000007.bin"
-    io.write_points(frame, points.numpy())
-    io.write_calib(root / "training" / "calib" / "000007.txt", cal)
-    loc, dims, ry = boxes_lidar_to_camera(boxes.double(), cal)
-    objs = [
-        io.KittiObject("Car", 0.0, 0, 0.0, (0.0, 0.0, 50.0, 50.0), tuple(d.tolist()), tuple(c.tolist()), float(r))
-        for c, d, r in zip(loc, dims, ry, strict=True)
-    ]
-    io.write_label(root / "training" / "label_2" / "000007.txt", objs)
-    return frame
+    write_frame(root, sim_frame)
+    return root / "training" / "velodyne" / f"{sim_frame.frame_id}.bin"
 
 
 def test_log_trace_read_back_matches_trace(tmp_path: Path, checkpoint: Path, scene) -> None:
@@ -85,10 +75,13 @@ def test_inspect_cli_with_labels(tmp_path: Path, checkpoint: Path, kitti_frame: 
     out = tmp_path / "frame.rrd"
     assert inspect_main([str(kitti_frame), "--checkpoint", str(checkpoint), "--rerun-save", str(out)]) == 0
     back = entity_instance_counts(out)
+    labelled = [o for o in io.read_label(kitti_frame.parents[1] / "label_2" / f"{kitti_frame.stem}.txt")
+                if not o.is_dontcare]
     assert back["world/points"] == io.read_points(kitti_frame).points.shape[0]
-    assert back["world/gt"] == 6  # labels found next to the frame
+    assert back["world/gt"] == len(labelled) > 0  # labels found next to the frame
     assert back["world/tp"] + back["world/fp"] == back["world/detections"]
-    assert back["world/tp"] + back["world/fn"] <= 6
+    detectable = sum(o.type in ("Car", "Pedestrian", "Cyclist") for o in labelled)
+    assert back["world/tp"] + back["world/fn"] == detectable
     assert sorted(p.name for p in tmp_path.iterdir()) == ["frame.rrd"]  # no partial file left
 
 
@@ -185,3 +178,63 @@ def test_checkpoint_with_the_wrong_config_is_refused(tmp_path: Path, checkpoint:
     assert r.returncode == 2, r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and "tensor" in r.stderr and "Traceback" not in r.stderr
     assert not list(tmp_path.glob("*.rrd*"))
+
+
+def test_rerun_serve_binds_loopback_on_free_ports(checkpoint: Path, kitti_frame: Path) -> None:
+    import re
+    import signal
+    import time
+    import urllib.request
+
+    import psutil
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "workbench.inspect", str(kitti_frame), "--checkpoint", str(checkpoint), "--rerun-serve"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
+    )
+    try:
+        url = None
+        deadline = time.time() + 120
+        while time.time() < deadline and url is None:
+            line = proc.stdout.readline()
+            m = re.search(r"serving the web viewer at (http://127\.0\.0\.1:(\d+)/\S+)", line)
+            if m:
+                url, web_port = m.group(1), int(m.group(2))
+            if not line and proc.poll() is not None:
+                break
+        assert url is not None, proc.stderr.read()
+        with urllib.request.urlopen(f"http://127.0.0.1:{web_port}/", timeout=10) as r:
+            assert r.status == 200
+        listening = [c.laddr for ch in psutil.Process(proc.pid).children(recursive=True)
+                     for c in ch.net_connections(kind="tcp") if c.status == psutil.CONN_LISTEN]
+        assert len(listening) >= 2 and all(a.ip == "127.0.0.1" for a in listening), listening
+        assert web_port in {a.port for a in listening} and 9876 not in {a.port for a in listening}
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
+def test_grid_points_coloured_by_level(tmp_path: Path, checkpoint: Path, scene) -> None:
+    from rerun.chunk import RrdReader
+
+    from detector.checkpoint import load_checkpoint
+    from workbench.rerun_log import LEVEL_COLORS
+
+    model = load_checkpoint(checkpoint)
+    tr = model.detect(scene[0], trace=True).trace
+    rec = rr.RecordingStream("test", recording_id="lv")
+    path = tmp_path / "lv.rrd"
+    rec.save(str(path))
+    log_trace(rec, tr, model.cfg.class_names, rois="all", color_grid_by="level")
+    rec.flush()
+    rec.disconnect()
+    for chunk in RrdReader(str(path)).stream().to_chunks():
+        name = str(chunk.entity_path).lstrip("/")
+        if name.startswith("world/grid/L"):
+            k = int(name[-1])
+            packed = np.asarray(chunk.to_record_batch().column("Points3D:colors")[0].values, dtype=np.uint32)
+            rgb = np.stack([(packed >> 24) & 255, (packed >> 16) & 255, (packed >> 8) & 255], axis=1)
+            empty = tr.grid.levels[k].empty.reshape(-1).numpy()
+            assert (rgb[~empty] == LEVEL_COLORS[k]).all() and (rgb[empty] == 90).all(), name

@@ -19,7 +19,6 @@ import torch
 from detector.boxes import count_points_in_boxes, iou_3d
 from detector.checkpoint import load_checkpoint
 from detector.config import PRESETS, AnchorConfig, NmsConfig, RoiHeadConfig, RpnConfig, preset
-from detector.data import io
 from detector.model import PopRcnn
 from detector.stages import GroundTruth, PointBatch
 from detector.train.augment import AugmentConfig, GtDatabase, augment, build_gt_database, gt_sample
@@ -195,54 +194,23 @@ def test_augmentation_moves_points_and_boxes_together() -> None:
 
 
 def _write_frames(root: Path, n: int) -> None:
-    cal = io.Calibration.kitti_like()
-    from detector.boxes import boxes_lidar_to_camera
+    """``n`` frames of the simulator's scenario API: three cars each, inside the tiny config's 32 x 32 m range."""
+    from detector.data.sim import ObjectSpec, simulate_scenario
+    from detector.data.sim.dataset import write_frame
 
     ids = []
     for i in range(n):
-        pts, boxes = synthetic_scene(i, num_cars=3)
-        boxes[:, 0] = torch.tensor([8.0, 16.0, 24.0])
-        boxes[:, 1] = torch.tensor([-6.0, 4.0, -2.0]) + i
-        pts, boxes = synthetic_scene_at(boxes, i)
-        fid = f"{i:06d}"
-        io.write_points(root / "training" / "velodyne" / f"{fid}.bin", pts.numpy())
-        io.write_calib(root / "training" / "calib" / f"{fid}.txt", cal)
-        loc, dims, ry = boxes_lidar_to_camera(boxes.double(), cal)
-        objs = [
-            io.KittiObject("Car", 0.0, 0, 0.0, (0.0, 0.0, 50.0, 50.0), tuple(d.tolist()), tuple(c.tolist()), float(r))
-            for c, d, r in zip(loc, dims, ry, strict=True)
+        cars = [
+            ObjectSpec("Car", distance_m=9.0 + i, azimuth_deg=-35.0 + 5 * i, heading_deg=10.0 * i),
+            ObjectSpec("Car", distance_m=16.0, azimuth_deg=15.0 - 3 * i, heading_deg=90.0 - 20 * i),
+            ObjectSpec("Car", distance_m=24.0 - i, azimuth_deg=-5.0 + 4 * i, heading_deg=-30.0),
         ]
-        io.write_label(root / "training" / "label_2" / f"{fid}.txt", objs)
-        ids.append(fid)
+        frame = simulate_scenario(cars, seed=i, frame_id=f"{i:06d}")
+        write_frame(root, frame)
+        ids.append(frame.frame_id)
     (root / "ImageSets").mkdir(parents=True, exist_ok=True)
     (root / "ImageSets" / "train.txt").write_text("\n".join(ids) + "\n")
     (root / "ImageSets" / "val.txt").write_text("\n".join(ids) + "\n")
-
-
-def synthetic_scene_at(boxes: torch.Tensor, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Ground inside the tiny range plus cars on the given boxes' surfaces."""
-    g = torch.Generator().manual_seed(seed)
-    gx, gy = torch.meshgrid(torch.linspace(1, 31, 90), torch.linspace(-15, 15, 90), indexing="ij")
-    ground = torch.stack([gx.reshape(-1), gy.reshape(-1), torch.full((gx.numel(),), -1.73)], 1)
-    boxes = boxes.clone()
-    boxes[:, 2] = -1.73 + boxes[:, 5] / 2
-    per = 500
-    u = torch.rand(len(boxes), per, 3, generator=g) - 0.5
-    face = torch.randint(0, 3, (len(boxes), per), generator=g)
-    sign = torch.where(torch.rand(len(boxes), per, generator=g) < 0.5, -0.5, 0.5)
-    u.scatter_(2, face[..., None], sign[..., None])
-    local = u * boxes[:, None, 3:6]
-    c, s = torch.cos(boxes[:, 6])[:, None], torch.sin(boxes[:, 6])[:, None]
-    xyz = torch.stack(
-        [
-            c * local[..., 0] - s * local[..., 1] + boxes[:, None, 0],
-            s * local[..., 0] + c * local[..., 1] + boxes[:, None, 1],
-            local[..., 2] + boxes[:, None, 2],
-        ],
-        -1,
-    )
-    pts = torch.cat([ground, xyz.reshape(-1, 3)])
-    return torch.cat([pts, torch.rand(len(pts), 1, generator=g)], 1).float(), boxes
 
 
 @pytest.fixture(scope="module")
@@ -420,3 +388,10 @@ def test_torchrun_two_processes_match_gradient_accumulation(tiny_data: Path, tmp
     for name, p in ref.named_parameters():
         assert torch.equal(p0[name], p1[name]), name
         assert torch.allclose(p0[name], p.detach(), atol=1e-5, rtol=1e-4), name
+
+
+def test_periodic_validation_writes_kitti_ap(tiny_data: Path, tmp_path: Path) -> None:
+    train(tiny_config(), tiny_data, tmp_path / "v", _tc(2, val_every=1, val_frames=2), progress=False)
+    rows = (tmp_path / "v" / "val_log.csv").read_text().splitlines()
+    assert rows[0] == "iteration,Car_3d_r40_moderate,Pedestrian_3d_r40_moderate,Cyclist_3d_r40_moderate"
+    assert rows[1].startswith("2,") and 0.0 <= float(rows[1].split(",")[1]) <= 100.0

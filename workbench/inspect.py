@@ -257,6 +257,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rois", default="top-5", help="RoIs whose grid pyramid is shown: all, top-K, or ids like 3,17")
     p.add_argument("--color-points-by", choices=("intensity", "height"), default="intensity")
     p.add_argument("--color-sparse-by", choices=("pca", "norm"), default="pca")
+    p.add_argument("--color-grid-by", choices=("norm", "level"), default="norm", help="POP-Pool grid point colours")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     return p
 
@@ -346,6 +347,7 @@ def _run(args: argparse.Namespace) -> int:
                 rois=rois,
                 color_points_by=args.color_points_by,
                 color_sparse_by=args.color_sparse_by,
+                color_grid_by=args.color_grid_by,
                 score_thresh=args.score_thresh,
                 title=f"{fr.name} — {model.cfg.name}",
             )

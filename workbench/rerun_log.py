@@ -8,7 +8,8 @@ Entity paths (stable; ARCHITECTURE.md §4, checked by the tests):
 ``world/voxels``           non-empty voxel centres (MeanVFE input), coloured by points per voxel
 ``world/sparse/{1x..8x}``  active sites of x_conv1..x_conv4, coloured by a PCA→RGB of their features or feature norm
 ``world/proposals``        RPN proposals (boxes, score labels)
-``world/grid/L{k}``        POP-Pool grid points of the selected RoIs, level k (0 = finest), coloured by pooled norm
+``world/grid/L{k}``        POP-Pool grid points of the selected RoIs, level k (0 = finest), coloured by the norm of the
+                           pooled features or by level; grey where the voxel query found nothing
 ``world/fused/L{k}``       the same points coloured by the norm of POP-Fuse's output (or the pooled features)
 ``world/detections``       final boxes by class, labels ``"Car 0.91 n=123 18.2m"`` (DADCS numbers)
 ``world/gt``               ground truth by class (when labels are given)
@@ -201,6 +202,7 @@ def log_trace(
     rois: str | Sequence[int] = "top-5",
     color_points_by: Literal["intensity", "height"] = "intensity",
     color_sparse_by: Literal["pca", "norm"] = "pca",
+    color_grid_by: Literal["norm", "level"] = "norm",
     score_thresh: float = 0.0,
     title: str = "",
 ) -> dict[str, int]:
@@ -279,8 +281,11 @@ def log_trace(
         p = lv.points[idx_t].reshape(-1, 3).detach().cpu().numpy()
         pooled = lv.features[idx_t].reshape(p.shape[0], -1).detach().norm(dim=1).cpu().numpy()
         empty = lv.empty[idx_t].reshape(-1).cpu().numpy()
-        col = _colormap(pooled, "turbo")
-        col[empty] = (90, 90, 90)
+        if color_grid_by == "level":
+            col = np.tile(np.array(LEVEL_COLORS[k % len(LEVEL_COLORS)], np.uint8), (len(p), 1))
+        else:
+            col = _colormap(pooled, "turbo")
+        col[empty] = (90, 90, 90)  # no source voxel within the radius
         log(f"world/grid/L{k}", rr.Points3D(p, colors=col, radii=0.04 + 0.02 * k, labels=None, class_ids=None), len(p))
         fused = trace.fused.levels[k][idx_t].reshape(p.shape[0], -1).detach().norm(dim=1).cpu().numpy()
         log(f"world/fused/L{k}", rr.Points3D(p, colors=_colormap(fused, "plasma"), radii=0.04 + 0.02 * k), len(p))
