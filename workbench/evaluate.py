@@ -35,7 +35,7 @@ import torch
 
 from detector.boxes import boxes_lidar_to_camera, corners
 from detector.cli import ArgumentParser, UsageError, parse, run_guarded
-from detector.data.io import Calibration, KittiObject, LabelError, atomic_write, write_label
+from detector.data.io import Calibration, KittiObject, LabelError, atomic_write, read_label, write_label
 from detector.data.kitti import KittiDataset, KittiFrame
 from workbench.analysis.matching import EvalInputs, FrameRecord, build_inputs
 
@@ -73,57 +73,14 @@ PROG = "python -m workbench.evaluate"
 def read_predictions(path: str | Path) -> list[KittiObject]:
     """Read one KITTI result file: 16 fields per line, the score last; blank lines skipped.
 
-    Unlike :func:`detector.data.io.read_label` this accepts the ``-1`` truncation/occlusion that detectors write
-    (OpenPCDet writes ``Car -1 -1 alpha ...``); those fields are not used for detections.
+    The ``-1`` truncation/occlusion that detectors write (OpenPCDet: ``Car -1 -1 alpha ...``) is accepted; those fields
+    are not used for detections.
 
     Raises:
         LabelError: a line without a score, with a wrong field count or a non-numeric / non-finite value
             (the message names ``file:line``).
     """
-    path = Path(path)
-    out = []
-    try:
-        text = path.read_text(encoding="utf-8")
-    except UnicodeDecodeError:
-        raise LabelError(f"{path}: not a text file (expected KITTI result lines)") from None
-    for lineno, line in enumerate(text.splitlines(), start=1):
-        fields = line.split()
-        if not fields:
-            continue
-        where = f"{path}:{lineno}"
-        if len(fields) == 15:
-            raise LabelError(f"{where}: prediction has no score (KITTI result lines need 16 fields, got 15)")
-        if len(fields) != 16:
-            raise LabelError(f"{where}: expected 16 fields (type, 14 numbers, score), got {len(fields)}")
-        try:
-            nums = [float(v) for v in fields[1:]]
-        except ValueError:
-            bad = next(v for v in fields[1:] if not _is_number(v))
-            raise LabelError(f"{where}: field {bad!r} is not a number") from None
-        if not all(math.isfinite(v) for v in nums):
-            raise LabelError(f"{where}: non-finite value in prediction line")
-        out.append(
-            KittiObject(
-                type=fields[0],
-                truncated=nums[0],
-                occluded=int(nums[1]),
-                alpha=nums[2],
-                bbox=(nums[3], nums[4], nums[5], nums[6]),
-                dimensions=(nums[7], nums[8], nums[9]),
-                location=(nums[10], nums[11], nums[12]),
-                rotation_y=nums[13],
-                score=nums[14],
-            )
-        )
-    return out
-
-
-def _is_number(v: str) -> bool:
-    try:
-        float(v)
-    except ValueError:
-        return False
-    return True
+    return read_label(path, require_score=True)
 
 
 def load_predictions(pred_dir: str | Path, ids: Sequence[str]) -> tuple[dict[str, list[KittiObject]], list[str], int]:

@@ -45,6 +45,7 @@ __all__ = [
     "CLASS_COLORS",
     "ENTITY_PATHS",
     "FrameLabels",
+    "boxes3d",
     "default_blueprint",
     "log_static",
     "log_trace",
@@ -166,7 +167,7 @@ def log_static(rec: rr.RecordingStream, class_names: Sequence[str]) -> None:
     rec.log("world", rr.AnnotationContext(infos), static=True)
 
 
-def _boxes(
+def boxes3d(
     boxes: torch.Tensor | np.ndarray,
     *,
     labels: Sequence[str] | None = None,
@@ -175,6 +176,7 @@ def _boxes(
     radius: float = 0.03,
     show_labels: bool | None = None,
 ) -> rr.Boxes3D:
+    """One batched Rerun ``Boxes3D`` (major wireframe) of (N, 7) boxes, via :func:`detector.boxes.boxes_to_rerun`."""
     import rerun as rr
 
     b = torch.as_tensor(np.asarray(boxes) if not isinstance(boxes, torch.Tensor) else boxes).reshape(-1, 7)
@@ -269,7 +271,7 @@ def log_trace(
     pscore = torch.sigmoid(trace.proposals.roi_scores[0][pm]).detach().cpu().numpy()
     log(
         "world/proposals",
-        _boxes(prop, labels=[f"{s:.2f}" for s in pscore], colors=(150, 150, 150), radius=0.015, show_labels=False),
+        boxes3d(prop, labels=[f"{s:.2f}" for s in pscore], colors=(150, 150, 150), radius=0.015, show_labels=False),
         len(prop),
     )
 
@@ -303,7 +305,7 @@ def log_trace(
     dfeat = dens.density[rows].cpu().numpy()
     names = [class_names[int(lb) - 1] for lb in dlabels]
     text = [f"{n} {s:.2f} n={int(c)} {d:.1f}m" for n, s, c, d in zip(names, dscores, npts, dist, strict=True)]
-    log("world/detections", _boxes(dboxes, labels=text, class_ids=dlabels.astype(np.int64), radius=0.04), len(dboxes))
+    log("world/detections", boxes3d(dboxes, labels=text, class_ids=dlabels.astype(np.int64), radius=0.04), len(dboxes))
 
     table = [
         "| # | class | score | points in box | distance (m) | density feature | RoI |",
@@ -319,16 +321,20 @@ def log_trace(
         gt_ids = np.array([class_names.index(n) + 1 if n in class_names else 0 for n in labels.names], dtype=np.int64)
         log(
             "world/gt",
-            _boxes(labels.boxes, labels=list(labels.names), class_ids=gt_ids, radius=0.02, show_labels=False),
+            boxes3d(labels.boxes, labels=list(labels.names), class_ids=gt_ids, radius=0.02, show_labels=False),
             len(labels.boxes),
         )
         if labels.pred_status is not None and labels.gt_status is not None:
             st = labels.pred_status[keep.cpu().numpy()]
             tp, fp = st >= 0, st < 0
             fn = labels.gt_status == -1
-            log("world/tp", _boxes(dboxes[torch.as_tensor(tp)], colors=STATUS_COLORS["tp"], radius=0.06), int(tp.sum()))
-            log("world/fp", _boxes(dboxes[torch.as_tensor(fp)], colors=STATUS_COLORS["fp"], radius=0.06), int(fp.sum()))
-            log("world/fn", _boxes(labels.boxes[fn], colors=STATUS_COLORS["fn"], radius=0.06), int(fn.sum()))
+            log(
+                "world/tp", boxes3d(dboxes[torch.as_tensor(tp)], colors=STATUS_COLORS["tp"], radius=0.06), int(tp.sum())
+            )
+            log(
+                "world/fp", boxes3d(dboxes[torch.as_tensor(fp)], colors=STATUS_COLORS["fp"], radius=0.06), int(fp.sum())
+            )
+            log("world/fn", boxes3d(labels.boxes[fn], colors=STATUS_COLORS["fn"], radius=0.06), int(fn.sum()))
 
     # -- stats and summary
     for stage, sec in trace.timings.items():

@@ -370,20 +370,34 @@ def _is_float(v: str) -> bool:
     return True
 
 
-def read_label(path: str | os.PathLike[str]) -> list[KittiObject]:
-    """Read a KITTI ``label_2`` (or result) file; blank lines are skipped, DontCare objects kept.
+def read_label(path: str | os.PathLike[str], *, require_score: bool = False) -> list[KittiObject]:
+    """Read a KITTI ``label_2`` or result file; blank lines are skipped, DontCare objects kept.
+
+    Args:
+        path: the file.
+        require_score: a detector's result file: every line must have the 16th (score) field.
 
     Raises:
-        LabelError: missing file or a malformed line (the message names ``file:line``).
+        LabelError: missing or non-text file, or a malformed line (the message names ``file:line``).
     """
     path = Path(path)
     if not path.is_file():
         raise LabelError(f"{path}: no such label file")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise LabelError(f"{path}: not a text file (expected KITTI label lines)") from None
     objects = []
-    with open(path, encoding="utf-8") as f:
-        for lineno, line in enumerate(f, start=1):
-            if line.strip():
-                objects.append(_parse_label_line(line, f"{path}:{lineno}"))
+    for lineno, line in enumerate(text.splitlines(), start=1):
+        if not line.strip():
+            continue
+        where = f"{path}:{lineno}"
+        if require_score and len(line.split()) != 16:
+            n = len(line.split())
+            if n == 15:
+                raise LabelError(f"{where}: prediction has no score (KITTI result lines need 16 fields, got 15)")
+            raise LabelError(f"{where}: expected 16 fields (type, 14 numbers, score), got {n}")
+        objects.append(_parse_label_line(line, where))
     return objects
 
 

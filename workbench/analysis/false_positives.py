@@ -1,0 +1,557 @@
+"""TIDE-style error attribution for 3D boxes, ΔAP per error type, and a table of every false positive.
+
+Definitions follow TIDE (`../shared/reference/EVALUATION.md` §3.1), adapted to LiDAR boxes as issue 7 asks (§3.2 lists
+the partial 3D adaptations that exist; none has a ΔAP oracle):
+
+* **Matching** (per frame, :func:`attribute_frame`): detections sorted by score (descending, stable); each takes the
+  same-class, still-unused ground truth it overlaps most and is a **TP** when that IoU reaches the match threshold of
+  its class (:attr:`ErrorConfig.match_iou`, 0.7 / 0.5 / 0.5 for Car / Pedestrian / Cyclist). IoU is BEV or 3D
+  (:attr:`ErrorConfig.iou`), from :func:`detector.boxes.iou_bev` / :func:`detector.boxes.iou_3d`, one (K, M) matrix per
+  frame.
+* Every other detection gets the first type that applies (TIDE's order): **Loc** — max same-class IoU (used or unused
+  GT) in ``[background_iou, match)``; **Cls** — max IoU with a GT of another class ``>=`` that GT class's match
+  threshold; **Dupe** — max IoU with an already matched same-class GT ``>=`` the match threshold; **Bkg** — IoU
+  ``< background_iou`` with every GT (also every detection in a frame without GT); **Both** — anything else (wrong class
+  and mislocalised).
+* **Miss**: a GT of an evaluated class that no detection matched and that no Loc/Cls error can claim.
+* **Oracle** (:func:`delta_ap`): fixing a type alone — Loc/Cls: the highest-scoring error on each unmatched GT becomes a
+  TP (a Cls error takes the GT's class), the other errors of that type are removed; Dupe/Bkg/Both: those detections
+  are removed; Miss: those GT leave the positive count. ``ΔAP = max(AP_fixed - AP, 0)``; ``All`` fixes every type at
+  once (AP 100 wherever a class has GT or detections).
+* **AP**: :func:`workbench.analysis.waymo_ap.mean_average_precision` (the Waymo metrics' trapezoid AP over the
+  precision envelope, EVALUATION.md §2.5) on the per-detection PR points of one class, ties in score merged, × 100.
+  Unlike KITTI R40 it reaches 100 on a perfect tiny case, which keeps the oracle's numbers readable on small splits.
+  A cell without GT scores 100 without detections and 0 with some.
+* **Range buckets** 0-30 / 30-50 / 50+ m (:func:`workbench.analysis.waymo_ap.range_bucket`, 3D or BEV centre
+  distance): a GT by its own centre; a detection by the centre of the GT its status refers to (TP, Loc, Cls, Dupe),
+  otherwise by its own centre — so a fixed error stays in its GT's bucket.
+
+The false-positive table (:func:`false_positive_table`) has one row per non-TP detection; a **possibly unlabelled
+object** is a Bkg false positive with ``score >= unlabelled_min_score`` and ``>= unlabelled_min_points`` LiDAR points
+inside its box (defaults 0.5 and 20; :class:`ErrorConfig`): a confident detection on real returns where no label is.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import TYPE_CHECKING, Literal
+
+import numpy as np
+import torch
+
+from detector.boxes import count_points_in_boxes, iou_3d, iou_bev
+from workbench.analysis.waymo_ap import mean_average_precision, range_bucket
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+__all__ = [
+    "ERROR_TYPES",
+    "FIX_TYPES",
+    "FP_COLUMNS",
+    "RANGES",
+    "STATUSES",
+    "ErrorConfig",
+    "FrameErrors",
+    "FrameInput",
+    "attribute_frame",
+    "attribute_frames",
+    "average_precision",
+    "delta_ap",
+    "error_counts",
+    "false_positive_table",
+    "miss_table",
+]
+
+#: Status codes of a detection: TP, then the five false-positive types in TIDE's order of precedence.
+ERROR_TYPES: tuple[str, ...] = ("Loc", "Cls", "Dupe", "Bkg", "Both")
+STATUSES: tuple[str, ...] = ("TP", *ERROR_TYPES)
+#: Types the oracle can fix (``All`` fixes every one at once).
+FIX_TYPES: tuple[str, ...] = (*ERROR_TYPES, "Miss", "All")
+RANGES: tuple[str, ...] = ("all", "0-30", "30-50", "50+")
+_TP, _LOC, _CLS, _DUPE, _BKG, _BOTH = range(6)
+
+
+@dataclass(frozen=True)
+class ErrorConfig:
+    """Thresholds of the attribution (EVALUATION.md §3.1; defaults as issue 7)."""
+
+    classes: tuple[str, ...] = ("Car", "Pedestrian", "Cyclist")
+    """Evaluated classes: detections of other classes are dropped, GT of other classes only feed the Cls / Bkg tests."""
+    match_iou: Mapping[str, float] = field(
+        default_factory=lambda: MappingProxyType({"Car": 0.7, "Pedestrian": 0.5, "Cyclist": 0.5})
+    )
+    """Match (TIDE ``pos_threshold``) per class; classes not listed use :attr:`default_match_iou`."""
+    default_match_iou: float = 0.5
+    background_iou: float = 0.1
+    """TIDE ``background_threshold``."""
+    iou: Literal["bev", "3d"] = "3d"
+    range_mode: Literal["3d", "bev"] = "3d"
+    """Centre distance of the range buckets (Waymo Hypot3, or BEV)."""
+    unlabelled_min_score: float = 0.5
+    unlabelled_min_points: int = 20
+
+    def __post_init__(self) -> None:
+        if self.iou not in ("bev", "3d"):
+            raise ValueError(f"iou must be 'bev' or '3d', got {self.iou!r}")
+        if self.range_mode not in ("bev", "3d"):
+            raise ValueError(f"range_mode must be 'bev' or '3d', got {self.range_mode!r}")
+        if not 0.0 <= self.background_iou <= 1.0:
+            raise ValueError(f"background_iou must lie in [0, 1], got {self.background_iou}")
+        object.__setattr__(self, "match_iou", MappingProxyType(dict(self.match_iou)))
+
+    def threshold(self, name: str) -> float:
+        """Match threshold of one class."""
+        return float(self.match_iou.get(name, self.default_match_iou))
+
+
+@dataclass(frozen=True, eq=False)
+class FrameInput:
+    """One frame's boxes in the LiDAR frame (gravity centre, ``x, y, z, dx, dy, dz, heading``)."""
+
+    frame_id: str
+    gt_boxes: np.ndarray
+    """(M, 7) ground truth, DontCare excluded."""
+    gt_names: Sequence[str]
+    pred_boxes: np.ndarray
+    """(K, 7) detections."""
+    pred_names: Sequence[str]
+    pred_scores: np.ndarray
+    points: np.ndarray | None = None
+    """(N, 3+) LiDAR points (for the point counts; None leaves them at -1)."""
+    density: Mapping[str, np.ndarray] | None = None
+    """Optional per-detection DADCS columns (e.g. ``dadcs_num_points``, ``dadcs_distance``, ``dadcs_density``)."""
+
+
+@dataclass(frozen=True, eq=False)
+class FrameErrors:
+    """The attribution of one frame (detections of non-evaluated classes already dropped)."""
+
+    frame_id: str
+    gt_boxes: np.ndarray
+    gt_names: np.ndarray
+    """(M,) object array."""
+    gt_status: np.ndarray
+    """(M,) int64: matched detection, -1 Miss, -2 unmatched, claimed by a Loc/Cls error, -3 class not evaluated."""
+    gt_distance: np.ndarray
+    gt_points: np.ndarray
+    """(M,) points inside each GT box (-1 without points)."""
+    pred_boxes: np.ndarray
+    pred_names: np.ndarray
+    pred_scores: np.ndarray
+    status: np.ndarray
+    """(K,) int64 index into :data:`STATUSES`."""
+    error_gt: np.ndarray
+    """(K,) GT the status refers to (TP: matched; Loc / Cls / Dupe: the one behind the test; Bkg / Both: the best
+    overlapping GT), -1 when no GT overlaps."""
+    error_iou: np.ndarray
+    """(K,) IoU with :attr:`error_gt` (0 without GT)."""
+    pred_distance: np.ndarray
+    pred_points: np.ndarray
+    density: Mapping[str, np.ndarray] = field(default_factory=dict)
+    points: np.ndarray | None = None
+
+    @property
+    def is_miss(self) -> np.ndarray:
+        """(M,) bool: Miss ground truth."""
+        return self.gt_status == -1
+
+
+def _iou_matrix(a: np.ndarray, b: np.ndarray, kind: str) -> np.ndarray:
+    if len(a) == 0 or len(b) == 0:
+        return np.zeros((len(a), len(b)))
+    fn = iou_3d if kind == "3d" else iou_bev
+    return fn(torch.from_numpy(np.asarray(a, np.float64)), torch.from_numpy(np.asarray(b, np.float64))).numpy()
+
+
+def _points_in(points: np.ndarray | None, boxes: np.ndarray) -> np.ndarray:
+    """Points inside each box (:func:`detector.boxes.count_points_in_boxes`), testing only the points within the box's
+    circumradius in x and y (points sorted by x once): exact, and ~20x faster than all points x all boxes."""
+    if points is None:
+        return np.full(len(boxes), -1, np.int64)
+    out = np.zeros(len(boxes), np.int64)
+    if len(boxes) == 0 or len(points) == 0:
+        return out
+    pts = np.asarray(points, np.float32)[:, :3]
+    pts = pts[np.argsort(pts[:, 0], kind="stable")]
+    b = np.asarray(boxes, np.float32)
+    r = 0.5 * np.hypot(b[:, 3], b[:, 4]) + 1e-3
+    lo = np.searchsorted(pts[:, 0], b[:, 0] - r, side="left")
+    hi = np.searchsorted(pts[:, 0], b[:, 0] + r, side="right")
+    for i in range(len(b)):
+        sub = pts[lo[i] : hi[i]]
+        sub = sub[np.abs(sub[:, 1] - b[i, 1]) <= r[i]]
+        if len(sub):
+            out[i] = int(count_points_in_boxes(torch.from_numpy(sub), torch.from_numpy(b[i : i + 1]))[0])
+    return out
+
+
+def attribute_frame(frame: FrameInput, config: ErrorConfig = ErrorConfig()) -> FrameErrors:
+    """Classify every detection of one frame as TP / Loc / Cls / Dupe / Bkg / Both and every GT as matched / Miss.
+
+    Rules in the module docstring (EVALUATION.md §3.1 adapted). One IoU matrix, vectorised tests; only the greedy
+    matching walks the detections (in score order).
+    """
+    gt_boxes = np.asarray(frame.gt_boxes, np.float64).reshape(-1, 7)
+    gt_names = np.asarray(list(frame.gt_names), dtype=object)
+    keep = np.array([n in config.classes for n in frame.pred_names], dtype=bool)
+    pred_boxes = np.asarray(frame.pred_boxes, np.float64).reshape(-1, 7)[keep]
+    pred_names = np.asarray(list(frame.pred_names), dtype=object)[keep]
+    pred_scores = np.asarray(frame.pred_scores, np.float64).reshape(-1)[keep]
+    if len(gt_boxes) != len(gt_names) or len(pred_boxes) != len(pred_names) or len(pred_boxes) != len(pred_scores):
+        raise ValueError(f"frame {frame.frame_id}: boxes, names and scores differ in length")
+    density = {k: np.asarray(v)[keep] for k, v in (frame.density or {}).items()}
+    k, m = len(pred_boxes), len(gt_boxes)
+
+    iou = _iou_matrix(pred_boxes, gt_boxes, config.iou)
+    same = pred_names[:, None] == gt_names[None, :] if k and m else np.zeros((k, m), bool)
+    fg = np.array([config.threshold(n) for n in pred_names], np.float64)
+    gt_fg = np.array([config.threshold(n) for n in gt_names], np.float64)
+    same_iou = np.where(same, iou, -1.0)
+
+    # Greedy, score-ordered matching within the class (TIDE ``_run``).
+    gt_match = np.full(m, -1, np.int64)
+    status = np.full(k, -1, np.int64)
+    error_gt = np.full(k, -1, np.int64)
+    order = np.argsort(-pred_scores, kind="stable")
+    if m:
+        for p in order:
+            row = np.where(gt_match < 0, same_iou[p], -1.0)
+            g = int(np.argmax(row))
+            if row[g] >= fg[p] and row[g] > 0:
+                status[p], error_gt[p], gt_match[g] = _TP, g, p
+
+    # Error types of the rest, first applicable (Loc, Cls, Dupe, Bkg, Both).
+    if m:
+        loc_g = np.argmax(same_iou, axis=1)
+        loc_v = same_iou[np.arange(k), loc_g]
+        cls_ok = np.where(~same & (iou >= gt_fg[None, :]), iou, -1.0)
+        cls_g = np.argmax(cls_ok, axis=1)
+        cls_v = cls_ok[np.arange(k), cls_g]
+        used_iou = np.where(same & (gt_match >= 0)[None, :], iou, -1.0)
+        dup_g = np.argmax(used_iou, axis=1)
+        dup_v = used_iou[np.arange(k), dup_g]
+        any_g = np.argmax(iou, axis=1)
+        any_v = iou[np.arange(k), any_g]
+    else:
+        loc_g = cls_g = dup_g = any_g = np.full(k, -1, np.int64)
+        loc_v = cls_v = dup_v = np.full(k, -1.0)
+        any_v = np.zeros(k)
+    free = status < 0
+    rules = (
+        (_LOC, (loc_v >= config.background_iou) & (loc_v < fg), loc_g),
+        (_CLS, cls_v >= 0, cls_g),
+        (_DUPE, (dup_v >= fg) & (dup_v >= 0), dup_g),
+        (_BKG, any_v < config.background_iou, any_g),
+        (_BOTH, np.ones(k, bool), any_g),
+    )
+    for code, cond, g in rules:
+        hit = free & cond
+        status[hit], error_gt[hit] = code, g[hit]
+        free &= ~hit
+    error_gt[(status == _BKG) & (any_v <= 0)] = -1  # no overlap at all: no GT to name
+    error_iou = np.where(error_gt >= 0, iou[np.arange(k), np.maximum(error_gt, 0)] if m else 0.0, 0.0)
+
+    evaluated = np.array([n in config.classes for n in gt_names], dtype=bool)
+    claimed = np.zeros(m, bool)
+    lc = (status == _LOC) | (status == _CLS)
+    claimed[error_gt[lc]] = True
+    gt_status = np.where(gt_match >= 0, gt_match, np.where(claimed, -2, -1))
+    gt_status = np.where(evaluated, gt_status, -3)
+
+    gt_dist, _ = range_bucket(gt_boxes[:, :3], config.range_mode) if m else (np.zeros(0), None)
+    pred_dist, _ = range_bucket(pred_boxes[:, :3], config.range_mode) if k else (np.zeros(0), None)
+    return FrameErrors(
+        frame_id=frame.frame_id,
+        gt_boxes=gt_boxes,
+        gt_names=gt_names,
+        gt_status=gt_status.astype(np.int64),
+        gt_distance=np.asarray(gt_dist, np.float64),
+        gt_points=_points_in(frame.points, gt_boxes),
+        pred_boxes=pred_boxes,
+        pred_names=pred_names,
+        pred_scores=pred_scores,
+        status=status,
+        error_gt=error_gt,
+        error_iou=np.asarray(error_iou, np.float64),
+        pred_distance=np.asarray(pred_dist, np.float64),
+        pred_points=_points_in(frame.points, pred_boxes),
+        density=density,
+        points=frame.points,
+    )
+
+
+def attribute_frames(
+    frames: Iterable[FrameInput],
+    config: ErrorConfig = ErrorConfig(),
+    *,
+    progress: bool = False,
+    total: int | None = None,
+) -> list[FrameErrors]:
+    """:func:`attribute_frame` over many frames (tqdm bar when ``progress``). Points are not kept past the counts."""
+    from tqdm.auto import tqdm
+
+    out = []
+    for f in tqdm(frames, desc="attribute", total=total, disable=None if progress else True, unit="frame"):
+        fe = attribute_frame(f, config)
+        out.append(FrameErrors(**{**fe.__dict__, "points": None}))
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# AP and the oracle
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def average_precision(scores: np.ndarray, is_tp: np.ndarray, num_gt: int) -> float:
+    """AP (percent) of one class from per-detection TP flags (see the module docstring for the definition).
+
+    PR points are taken after each distinct score (descending); the area is
+    :func:`workbench.analysis.waymo_ap.mean_average_precision`. ``num_gt == 0``: 100 without detections, else 0.
+    """
+    s = np.asarray(scores, np.float64).reshape(-1)
+    t = np.asarray(is_tp, bool).reshape(-1)
+    if num_gt <= 0:
+        return 100.0 if len(s) == 0 else 0.0
+    if len(s) == 0:
+        return 0.0
+    order = np.argsort(-s, kind="stable")
+    s, t = s[order], t[order]
+    ctp = np.cumsum(t)
+    cfp = np.cumsum(~t)
+    last = np.r_[s[1:] != s[:-1], True]  # last detection of each distinct score
+    prec = ctp[last] / (ctp[last] + cfp[last])
+    rec = ctp[last] / num_gt
+    return 100.0 * mean_average_precision(prec, rec)
+
+
+@dataclass(frozen=True, eq=False)
+class _Flat:
+    """All frames' detections and GT concatenated, with global GT ids."""
+
+    cls: np.ndarray
+    score: np.ndarray
+    status: np.ndarray
+    gt: np.ndarray
+    """global GT id of error_gt (-1 none)."""
+    bucket: np.ndarray
+    gt_cls: np.ndarray
+    gt_bucket: np.ndarray
+    gt_evaluated: np.ndarray
+    gt_matched: np.ndarray
+    gt_miss: np.ndarray
+
+
+def _flatten(frames: Sequence[FrameErrors], config: ErrorConfig) -> _Flat:
+    def cat(xs: list[np.ndarray], dtype: type) -> np.ndarray:
+        return np.concatenate(xs).astype(dtype) if xs else np.zeros(0, dtype)
+
+    def bucket(d: np.ndarray) -> np.ndarray:
+        return np.where(d < 30.0, 0, np.where(d < 50.0, 1, 2))
+
+    offs = np.cumsum([0] + [len(f.gt_boxes) for f in frames])
+    gt_id = [np.where(f.error_gt >= 0, f.error_gt + o, -1) for f, o in zip(frames, offs[:-1], strict=True)]
+    gt_bucket = cat([bucket(f.gt_distance) for f in frames], np.int64)
+    g = cat(gt_id, np.int64)
+    own = cat([bucket(f.pred_distance) for f in frames], np.int64)
+    status = cat([f.status for f in frames], np.int64)
+    refers = (g >= 0) & np.isin(status, (_TP, _LOC, _CLS, _DUPE))
+    gt_status = cat([f.gt_status for f in frames], np.int64)
+    return _Flat(
+        cls=cat([f.pred_names for f in frames], object),
+        score=cat([f.pred_scores for f in frames], np.float64),
+        status=status,
+        gt=g,
+        bucket=np.where(refers, gt_bucket[np.maximum(g, 0)] if len(gt_bucket) else own, own),
+        gt_cls=cat([f.gt_names for f in frames], object),
+        gt_bucket=gt_bucket,
+        gt_evaluated=gt_status != -3,
+        gt_matched=gt_status >= 0,
+        gt_miss=gt_status == -1,
+    )
+
+
+def _fixed(flat: _Flat, fix: set[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Apply the oracle for the types in ``fix``: (class, score, is_tp, bucket) of the kept detections, GT kept mask."""
+    cls = flat.cls.copy()
+    keep = np.ones(len(cls), bool)
+    tp = flat.status == _TP
+    codes = {name: i + 1 for i, name in enumerate(ERROR_TYPES)}
+    for name in ("Dupe", "Bkg", "Both"):
+        if name in fix:
+            keep &= flat.status != codes[name]
+    fixable = np.zeros(len(cls), bool)
+    for name in ("Loc", "Cls"):
+        if name in fix:
+            fixable |= flat.status == codes[name]
+    if fixable.any():
+        keep &= ~fixable
+        used = flat.gt_matched.copy()
+        for p in np.flatnonzero(fixable)[np.argsort(-flat.score[fixable], kind="stable")]:
+            g = flat.gt[p]
+            if g >= 0 and not used[g]:
+                used[g] = True
+                keep[p], tp[p] = True, True
+                if flat.status[p] == _CLS:
+                    cls[p] = flat.gt_cls[g]
+    gt_keep = flat.gt_evaluated.copy()
+    if "Miss" in fix:
+        gt_keep &= ~flat.gt_miss
+    return cls[keep], flat.score[keep], tp[keep], flat.bucket[keep], gt_keep
+
+
+def delta_ap(frames: Sequence[FrameErrors], config: ErrorConfig = ErrorConfig()) -> pd.DataFrame:
+    """ΔAP per error type × class × range bucket (TIDE's oracle, each type fixed alone; ``All`` fixes all at once).
+
+    Returns a tidy table: ``category`` (a class, or ``mean`` over the classes with GT in that range), ``range``
+    (``all`` or a bucket), ``error_type`` (:data:`FIX_TYPES`), ``ap``, ``ap_fixed``, ``delta_ap``
+    (``max(ap_fixed - ap, 0)``), ``num_gt``, ``num_det`` (detections in the cell before fixing), ``num_errors``
+    (detections of that type in the cell — a Cls error counts for its predicted class and its GT's class, since the
+    fix moves it — or Miss GT; ``All``: every non-TP detection plus the Miss GT).
+    """
+    import pandas as pd
+
+    flat = _flatten(frames, config)
+    fixes = {t: ({*ERROR_TYPES, "Miss"} if t == "All" else {t}) for t in FIX_TYPES}
+    variants = {"": _fixed(flat, set())} | {t: _fixed(flat, f) for t, f in fixes.items()}
+    codes = {name: i + 1 for i, name in enumerate(ERROR_TYPES)}
+    det_gt_cls = np.where(flat.gt >= 0, flat.gt_cls[np.maximum(flat.gt, 0)] if len(flat.gt_cls) else "", "")
+    rows = []
+    for r, rname in enumerate(RANGES):
+        per_type: dict[str, list[tuple[float, float]]] = {t: [] for t in FIX_TYPES}
+        for c in config.classes:
+
+            def cell(v: tuple, c: str = c, r: int = r) -> tuple[float, int]:
+                cls, score, tp, bucket, gt_keep = v
+                sel = (cls == c) & ((bucket == r - 1) if r else True)
+                gsel = gt_keep & (flat.gt_cls == c) & ((flat.gt_bucket == r - 1) if r else True)
+                n = int(gsel.sum())
+                return average_precision(score[sel], tp[sel], n), n
+
+            base, n_gt = cell(variants[""])
+            in_cell = (flat.cls == c) & ((flat.bucket == r - 1) if r else True)
+            n_det = int(in_cell.sum())
+            g_cell = flat.gt_evaluated & (flat.gt_cls == c) & ((flat.gt_bucket == r - 1) if r else True)
+            for t in FIX_TYPES:
+                fixed, _ = cell(variants[t])
+                if t == "Miss":
+                    n_err = int((g_cell & flat.gt_miss).sum())
+                elif t == "All":
+                    n_err = int((in_cell & (flat.status != _TP)).sum() + (g_cell & flat.gt_miss).sum())
+                elif t == "Cls":  # a Cls error counts for its own class and for the class of its GT
+                    into = (det_gt_cls == c) & ((flat.bucket == r - 1) if r else True)
+                    n_err = int(((in_cell | into) & (flat.status == _CLS)).sum())
+                else:
+                    n_err = int((in_cell & (flat.status == codes[t])).sum())
+                rows.append((c, rname, t, base, fixed, max(fixed - base, 0.0), n_gt, n_det, n_err))
+                if n_gt > 0:
+                    per_type[t].append((base, fixed))
+        for t in FIX_TYPES:
+            if per_type[t]:
+                b = float(np.mean([x[0] for x in per_type[t]]))
+                f = float(np.mean([x[1] for x in per_type[t]]))
+                mine = [row for row in rows if row[1] == rname and row[2] == t and row[0] != "mean"]
+                n_gt, n_det, n_err = (int(sum(row[i] for row in mine)) for i in (6, 7, 8))
+                rows.append(("mean", rname, t, b, f, max(f - b, 0.0), n_gt, n_det, n_err))
+    columns = ["category", "range", "error_type", "ap", "ap_fixed", "delta_ap", "num_gt", "num_det", "num_errors"]
+    return pd.DataFrame(rows, columns=columns)
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Tables
+# ----------------------------------------------------------------------------------------------------------------------
+
+FP_COLUMNS: tuple[str, ...] = (
+    "frame",
+    "det_index",
+    "category",
+    "score",
+    "error_type",
+    "best_iou",
+    "gt_index",
+    "gt_category",
+    "distance",
+    "num_points",
+    "possibly_unlabelled",
+    "x",
+    "y",
+    "z",
+    "dx",
+    "dy",
+    "dz",
+    "heading",
+)
+
+
+def false_positive_table(frames: Sequence[FrameErrors], config: ErrorConfig = ErrorConfig()) -> pd.DataFrame:
+    """One row per false positive, sorted by score (descending).
+
+    Columns :data:`FP_COLUMNS`: ``det_index`` is the detection's row in its frame (after dropping non-evaluated
+    classes), ``best_iou`` / ``gt_index`` / ``gt_category`` the GT its error type refers to (see
+    :attr:`FrameErrors.error_gt`; -1 / empty without GT), ``distance`` the box centre's range (m), ``num_points`` the
+    LiDAR points inside the box (-1 without points), ``possibly_unlabelled`` the rule of :class:`ErrorConfig`, the box
+    in LiDAR coordinates; plus every DADCS column the frames carry (NaN where a frame has none).
+    """
+    import pandas as pd
+
+    parts = []
+    for f in frames:
+        fp = np.flatnonzero(f.status != _TP)
+        if fp.size == 0:
+            continue
+        g = f.error_gt[fp]
+        has = g >= 0
+        status = f.status[fp]
+        cols: dict[str, object] = {
+            "frame": f.frame_id,
+            "det_index": fp,
+            "category": f.pred_names[fp],
+            "score": f.pred_scores[fp],
+            "error_type": np.array(STATUSES, dtype=object)[status],
+            "best_iou": f.error_iou[fp],
+            "gt_index": np.where(has, g, -1),
+            "gt_category": np.where(has, f.gt_names[np.maximum(g, 0)] if len(f.gt_names) else "", ""),
+            "distance": f.pred_distance[fp],
+            "num_points": f.pred_points[fp],
+            "possibly_unlabelled": (status == _BKG)
+            & (f.pred_scores[fp] >= config.unlabelled_min_score)
+            & (f.pred_points[fp] >= config.unlabelled_min_points),
+        }
+        for j, name in enumerate(("x", "y", "z", "dx", "dy", "dz", "heading")):
+            cols[name] = f.pred_boxes[fp, j]
+        for key, values in f.density.items():
+            v = np.asarray(values, np.float64)
+            cols[key] = v[fp] if v.ndim == 1 else [tuple(x) for x in v[fp]]
+        parts.append(pd.DataFrame(cols))
+    if not parts:
+        return pd.DataFrame({c: pd.Series(dtype=object) for c in FP_COLUMNS})
+    out = pd.concat(parts, ignore_index=True)
+    return out.sort_values("score", ascending=False, kind="stable").reset_index(drop=True)
+
+
+def miss_table(frames: Sequence[FrameErrors]) -> pd.DataFrame:
+    """One row per Miss: ``frame``, ``gt_index``, ``category``, ``distance``, ``num_points``."""
+    import pandas as pd
+
+    rows = [
+        (f.frame_id, int(i), str(f.gt_names[i]), float(f.gt_distance[i]), int(f.gt_points[i]))
+        for f in frames
+        for i in np.flatnonzero(f.is_miss)
+    ]
+    return pd.DataFrame(rows, columns=["frame", "gt_index", "category", "distance", "num_points"])
+
+
+def error_counts(frames: Sequence[FrameErrors], config: ErrorConfig = ErrorConfig()) -> pd.DataFrame:
+    """Counts per class × status: ``category``, then one column per :data:`STATUSES` entry and ``Miss``."""
+    import pandas as pd
+
+    rows = []
+    for c in config.classes:
+        row: dict[str, object] = {"category": c}
+        for i, s in enumerate(STATUSES):
+            row[s] = int(sum(((f.pred_names == c) & (f.status == i)).sum() for f in frames))
+        row["Miss"] = int(sum(((f.gt_names == c) & f.is_miss).sum() for f in frames))
+        rows.append(row)
+    return pd.DataFrame(rows, columns=["category", *STATUSES, "Miss"])

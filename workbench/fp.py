@@ -1,0 +1,450 @@
+"""``python -m workbench.fp``: why each false positive is wrong, what fixing each error type gains, and a look at them.
+
+Usage::
+
+    python -m workbench.fp --data DATASET_DIR --split val (--predictions DIR | --checkpoint CKPT | --preset NAME) \\
+        --out OUT_DIR [--top K] [--rerun-save fp.rrd] [--iou 3d|bev]
+
+Every detection is attributed TIDE-style (TP, Loc, Cls, Dupe, Bkg, Both; unmatched GT are Miss) and the oracle ΔAP of
+each type is computed per class and range bucket — definitions in :mod:`workbench.analysis.false_positives` and
+`../shared/reference/EVALUATION.md` §3. ``OUT_DIR`` receives:
+
+* ``false_positives.csv`` — one row per false positive (``frame, det_index, category, score, error_type, best_iou,
+  gt_index, gt_category, distance, num_points, possibly_unlabelled``, the LiDAR box, and ``dadcs_*`` columns when the
+  detector ran here with its trace);
+* ``misses.csv`` (``frame, gt_index, category, distance, num_points``), ``delta_ap.csv`` (tidy ΔAP table);
+* ``errors.md`` (counts and ΔAP per type × class × range), ``report.md`` (the same plus the top-K false positives);
+* ``delta_ap.png`` (ΔAP per error type per class) and ``gallery/NNN_<frame>_<type>.png`` (BEV crops of the top-K
+  false positives: points, the FP box in red, GT in green, other detections in grey, a caption);
+* with ``--rerun-save``: a Rerun recording with one step of the ``fp`` timeline per listed false positive (the
+  frame's points, ``world/fp`` in red, ``world/gt`` dimmed green, ``world/detections`` dimmed grey, and ``fp/info``, a
+  markdown panel with its row).
+
+``--top K`` (default 20; 0 = all) limits the gallery, the report listing and the Rerun steps to the K highest-scoring
+false positives. Predictions come from ``--predictions`` (KITTI result files,
+:func:`workbench.evaluate.load_predictions`) or from running the detector here
+(:func:`workbench.evaluate.predict_split`, in memory, with the DADCS trace; default: the demo model). Everything is
+computed before anything is written, and files are written atomically: bad input gives one line on stderr, exit
+status 2, and no output.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import sys
+import tempfile
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from detector.cli import ArgumentParser, UsageError, parse, run_guarded
+from detector.data.io import KittiObject, LabelError, atomic_write
+from detector.data.kitti import KittiDataset, KittiFrame, labels_to_lidar
+from workbench.analysis.false_positives import (
+    ERROR_TYPES,
+    ErrorConfig,
+    FrameErrors,
+    FrameInput,
+    attribute_frames,
+    delta_ap,
+    error_counts,
+    false_positive_table,
+    miss_table,
+)
+
+if TYPE_CHECKING:
+    import pandas as pd
+    from matplotlib.figure import Figure
+
+__all__ = ["build_report", "main", "plot_delta_ap", "plot_fp_crop"]
+
+PROG = "python -m workbench.fp"
+_BOX_COLS = ["x", "y", "z", "dx", "dy", "dz", "heading"]
+
+
+def _parser() -> ArgumentParser:
+    p = ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", required=True, help="KITTI-layout dataset folder (holding training/ and ImageSets/)")
+    p.add_argument("--split", default="val", help="ImageSets split name, or 'all' (default: val)")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--predictions", help="folder of KITTI result files <id>.txt (16 fields, score last)")
+    src.add_argument("--checkpoint", help="run the detector from this checkpoint (default: the demo model)")
+    src.add_argument("--preset", help="run the detector with a named preset (untrained weights)")
+    p.add_argument("--device", default="cpu", help="device for the detector (cpu or cuda)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--top", type=int, default=20, help="false positives in the gallery / report / recording (0 = all)")
+    p.add_argument("--rerun-save", help="also write a Rerun recording (.rrd) with one 'fp' step per listed FP")
+    p.add_argument("--iou", choices=("3d", "bev"), default="3d", help="IoU of the attribution (default: 3d)")
+    p.add_argument("--background-iou", type=float, default=0.1, help="TIDE background threshold (default: 0.1)")
+    p.add_argument("--range-mode", choices=("3d", "bev"), default="3d", help="centre distance of the range buckets")
+    p.add_argument("--unlabelled-score", type=float, default=0.5, help="'possibly unlabelled': minimum score")
+    p.add_argument("--unlabelled-points", type=int, default=20, help="'possibly unlabelled': minimum points inside")
+    p.add_argument("--ids", help="only these frame ids (comma-separated; must be in the split)")
+    p.add_argument("--frames-limit", type=int, help="only the first N frames of the split")
+    p.add_argument("--no-figures", action="store_true", help="skip delta_ap.png and the gallery")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    return p
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Inputs
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def _select_ids(args: Any, dataset: KittiDataset) -> list[str]:
+    ids = list(dataset.ids)
+    if args.ids:
+        wanted = list(dict.fromkeys(i.strip() for i in args.ids.split(",") if i.strip()))
+        unknown = [i for i in wanted if i not in set(ids)]
+        if unknown:
+            raise UsageError(f"--ids: {', '.join(unknown[:5])} not in split {args.split!r}")
+        ids = wanted
+    if args.frames_limit is not None:
+        ids = ids[: args.frames_limit]
+    if not ids:
+        raise UsageError(f"split {args.split!r} of {args.data} has no frames")
+    return ids
+
+
+def _run_model(
+    args: Any, dataset: KittiDataset, ids: Sequence[str]
+) -> tuple[dict[str, list[KittiObject]], dict[str, dict[str, np.ndarray]]]:
+    """Run the detector in memory with its trace: KITTI lines per frame and the DADCS numbers of each line."""
+    from workbench.evaluate import detections_to_kitti, predict_split
+    from workbench.inspect import DEMO_CHECKPOINT, resolve_model
+
+    if args.checkpoint is None and args.preset is None and not DEMO_CHECKPOINT.is_file():
+        raise UsageError("give --predictions, --checkpoint or --preset (there is no demo model in assets/models yet)")
+    model, warning = resolve_model(args.checkpoint, args.preset, args.device)
+    if warning:
+        print(f"{PROG}: warning: {warning}", file=sys.stderr)
+    names = model.cfg.class_names
+    density: dict[str, dict[str, np.ndarray]] = {}
+
+    def predict(frame: KittiFrame) -> list[KittiObject]:
+        if frame.calib is None:
+            raise LabelError(f"frame {frame.frame_id}: no calibration file")
+        out = model.detect(frame.points, trace=True)
+        det = out.detections
+        if out.trace is not None:
+            d = out.trace.density
+            roi = det.roi_index.cpu()
+            cols = {
+                "dadcs_num_points": d.num_points.cpu()[roi].numpy(),
+                "dadcs_distance": d.distance.cpu()[roi].numpy(),
+            }
+            feat = d.density.cpu()[roi].numpy().reshape(len(roi), -1)
+            for j in range(feat.shape[1]):
+                cols[f"dadcs_density_{j}"] = feat[:, j]
+            density[frame.frame_id] = cols
+        labels = [names[int(k) - 1] for k in det.labels.tolist()]
+        return detections_to_kitti(det.boxes.cpu().numpy(), det.scores.cpu().numpy(), labels, frame.calib)
+
+    preds = predict_split(dataset, ids, predict, out_dir=None, progress=not args.quiet)
+    return preds, density
+
+
+def _frame_inputs(
+    dataset: KittiDataset,
+    ids: Sequence[str],
+    preds: dict[str, list[KittiObject]],
+    density: dict[str, dict[str, np.ndarray]],
+) -> Iterator[FrameInput]:
+    for frame_id in ids:
+        frame = dataset.frame(frame_id)
+        if frame.objects is None:
+            raise LabelError(f"{dataset.label_dir / (frame_id + '.txt')}: frame {frame_id} has no label file")
+        if frame.calib is None:
+            raise LabelError(f"{dataset.calib_dir / (frame_id + '.txt')}: frame {frame_id} has no calibration file")
+        gt = labels_to_lidar(frame.objects, frame.calib)
+        det = labels_to_lidar(preds.get(frame_id, []), frame.calib)
+        scores = np.array([o.score for o in det.objects], np.float64)
+        yield FrameInput(
+            frame_id, gt.boxes, gt.names, det.boxes, det.names, scores, frame.points, density.get(frame_id)
+        )
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Report and figures
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def build_report(counts: pd.DataFrame, dap: pd.DataFrame, config: ErrorConfig, info: dict[str, Any]) -> str:
+    """``errors.md``: run facts, counts per class × status, ΔAP per type × class (all ranges) and per range.
+
+    Cells without GT and without detections are left out (their AP of 100 says nothing).
+    """
+    from workbench.analysis.breakdown import to_markdown
+
+    thr = ", ".join(f"{c} {config.threshold(c):g}" for c in config.classes)
+    lines = [
+        "# False-positive analysis",
+        "",
+        f"- data: `{info.get('data')}`, split `{info.get('split')}`, {info.get('frames')} frames; "
+        f"predictions: {info.get('source')}",
+        f"- IoU: {config.iou.upper()}; match thresholds: {thr}; background IoU {config.background_iou:g}; "
+        f"range buckets by {config.range_mode.upper()} centre distance",
+        f"- possibly unlabelled: Bkg with score >= {config.unlabelled_min_score:g} and >= "
+        f"{config.unlabelled_min_points} points inside",
+        "- definitions: TIDE adapted to 3D boxes (EVALUATION.md §3; `workbench/analysis/false_positives.py`); AP is "
+        "the Waymo-metrics trapezoid AP over the precision envelope, x 100; ΔAP = max(AP with that type fixed - AP, 0)",
+        "",
+        "## Counts",
+        "",
+        to_markdown(counts),
+        "",
+    ]
+    for rname in ("all", "0-30", "30-50", "50+"):
+        sel = dap[dap["range"] == rname]
+        if sel.empty:
+            continue
+        wide = sel.pivot(index="category", columns="error_type", values="delta_ap")
+        base = sel.groupby("category", sort=False)[["ap", "num_gt", "num_det"]].first()
+        base = base[(base["num_gt"] > 0) | (base["num_det"] > 0)]  # a cell with nothing in it says nothing
+        order = [c for c in (*config.classes, "mean") if c in wide.index and c in base.index]
+        if not order:
+            continue
+        table = base.loc[order].join(wide.loc[order])[["ap", "num_gt", "num_det", *ERROR_TYPES, "Miss", "All"]]
+        table = table.reset_index().rename(columns={"ap": "AP", "num_gt": "GT", "num_det": "detections"})
+        title = "all ranges" if rname == "all" else f"range {rname} m"
+        lines += [f"## ΔAP per error type, {title}", "", to_markdown(table.round(2)), ""]
+    return "\n".join(lines)
+
+
+def plot_delta_ap(dap: pd.DataFrame, classes: Sequence[str]) -> Figure:
+    """Grouped bars: ΔAP (all ranges) per error type (Loc, Cls, Dupe, Bkg, Both, Miss), one bar per class."""
+    from matplotlib.figure import Figure
+
+    types = [*ERROR_TYPES, "Miss"]
+    sel = dap[(dap["range"] == "all") & dap["error_type"].isin(types) & dap["category"].isin(list(classes))]
+    fig = Figure(figsize=(7.5, 3.6), layout="constrained")
+    ax = fig.add_subplot()
+    width = 0.8 / max(len(classes), 1)
+    x = np.arange(len(types))
+    for i, c in enumerate(classes):
+        vals = sel[sel["category"] == c].set_index("error_type").reindex(types)["delta_ap"].fillna(0.0)
+        ax.bar(x + (i - (len(classes) - 1) / 2) * width, vals.to_numpy(), width, label=c)
+    ax.set_xticks(x, types)
+    ax.set_ylabel("ΔAP (AP points)")
+    ax.set_title("AP gained by fixing one error type (oracle, TIDE-style)")
+    ax.legend(fontsize=8)
+    ax.grid(axis="y", alpha=0.3)
+    return fig
+
+
+def _bev_polygon(box: np.ndarray) -> np.ndarray:
+    import torch
+
+    from detector.boxes import corners_bev
+
+    return corners_bev(torch.as_tensor(np.asarray(box, np.float64)).reshape(-1, 7)).numpy()
+
+
+def plot_fp_crop(row: pd.Series, points: np.ndarray, fe: FrameErrors, radius: float = 10.0) -> Figure:
+    """BEV crop around one false positive: points, the FP box (red), GT (green), other detections (grey), caption."""
+    from matplotlib.figure import Figure
+
+    cx, cy = float(row["x"]), float(row["y"])
+    fig = Figure(figsize=(4.2, 4.4), layout="constrained")
+    ax = fig.add_subplot()
+    near = (np.abs(points[:, 0] - cx) < radius) & (np.abs(points[:, 1] - cy) < radius)
+    p = points[near]
+    ax.scatter(p[:, 0], p[:, 1], s=1.5, c=p[:, 2], cmap="viridis", linewidths=0)
+
+    def draw(boxes: np.ndarray, color: str, lw: float, alpha: float) -> None:
+        for poly in _bev_polygon(boxes) if len(boxes) else []:
+            closed = np.vstack([poly, poly[:1]])
+            ax.plot(closed[:, 0], closed[:, 1], color=color, lw=lw, alpha=alpha)
+            ax.plot(closed[3:5, 0], closed[3:5, 1], color=color, lw=lw * 2, alpha=alpha)  # front edge (FR -> FL)
+
+    others = np.delete(fe.pred_boxes, int(row["det_index"]), axis=0)
+    draw(others, "0.5", 1.0, 0.7)
+    draw(fe.gt_boxes, "tab:green", 1.5, 0.9)
+    draw(row[_BOX_COLS].to_numpy(np.float64), "tab:red", 2.0, 1.0)
+    ax.set_xlim(cx - radius, cx + radius)
+    ax.set_ylim(cy - radius, cy + radius)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(_caption(row), fontsize=8)
+    return fig
+
+
+def _caption(row: pd.Series) -> str:
+    gt = f" vs {row['gt_category']} #{int(row['gt_index'])}" if int(row["gt_index"]) >= 0 else ""
+    flag = " — possibly unlabelled" if bool(row["possibly_unlabelled"]) else ""
+    return (
+        f"{row['frame']}: {row['category']} {row['error_type']} score {float(row['score']):.2f}\n"
+        f"IoU {float(row['best_iou']):.2f}{gt}, {float(row['distance']):.1f} m, {int(row['num_points'])} pts{flag}"
+    )
+
+
+def _figure_png(fig: Figure) -> bytes:
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    return buf.getvalue()
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Rerun
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def _log_rerun(
+    path: Path, listed: pd.DataFrame, by_frame: dict[str, FrameErrors], load_points: Any, classes: Sequence[str]
+) -> None:
+    """One ``fp`` step per listed row, written to a temporary file beside ``path`` and renamed at the end."""
+    import rerun as rr
+
+    from workbench.rerun_log import STATUS_COLORS, boxes3d, log_static
+
+    fd, name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".rrd.partial", dir=path.parent)
+    os.close(fd)
+    tmp = Path(name)
+    rec = rr.RecordingStream("pop_rcnn_workbench", recording_id=f"fp-{path.stem}")
+    try:
+        rec.save(str(tmp))
+        log_static(rec, classes)
+        for step, row in enumerate(listed.itertuples(index=False)):
+            r = row._asdict()
+            fe = by_frame[r["frame"]]
+            pts = load_points(r["frame"])
+            rec.set_time("fp", sequence=step)
+            rec.log("world/points", rr.Points3D(pts[:, :3], colors=(170, 170, 170), radii=0.02))
+            box = np.array([r[c] for c in _BOX_COLS], np.float64)
+            label = f"{r['error_type']} {r['category']} {r['score']:.2f} IoU {r['best_iou']:.2f}"
+            rec.log("world/fp", boxes3d(box, labels=[label], colors=STATUS_COLORS["fp"], radius=0.06))
+            rec.log("world/gt", boxes3d(fe.gt_boxes, labels=list(fe.gt_names), colors=(60, 160, 60), radius=0.02))
+            others = np.delete(fe.pred_boxes, int(r["det_index"]), axis=0)
+            rec.log("world/detections", boxes3d(others, colors=(120, 120, 120), radius=0.015))
+            table = "\n".join(f"| {k} | {v:.3f} |" if isinstance(v, float) else f"| {k} | {v} |" for k, v in r.items())
+            text = f"### False positive {step + 1} of {len(listed)}\n\n| field | value |\n|---|---|\n{table}"
+            rec.log("fp/info", rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN))
+        rec.flush()
+        rec.disconnect()
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Entry point
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the exit status."""
+    args = parse(_parser(), argv)
+
+    def body() -> int:
+        if args.frames_limit is not None and args.frames_limit < 1:
+            raise UsageError(f"--frames-limit must be >= 1, got {args.frames_limit}")
+        if args.top < 0:
+            raise UsageError(f"--top must be >= 0, got {args.top}")
+        if not 0.0 <= args.background_iou <= 1.0:
+            raise UsageError(f"--background-iou must lie in [0, 1], got {args.background_iou}")
+        out = Path(args.out)
+        if out.exists() and not out.is_dir():
+            raise UsageError(f"{out}: --out exists and is not a folder")
+        rrd = Path(args.rerun_save) if args.rerun_save else None
+        if rrd is not None:
+            if rrd.is_dir():
+                raise UsageError(f"{rrd}: is a directory; give a file name ending in .rrd")
+            if not rrd.parent.exists():
+                raise UsageError(f"{rrd.parent}: folder of --rerun-save does not exist")
+        dataset = KittiDataset(args.data, args.split)
+        ids = _select_ids(args, dataset)
+        config = ErrorConfig(
+            iou=args.iou,
+            background_iou=args.background_iou,
+            range_mode=args.range_mode,
+            unlabelled_min_score=args.unlabelled_score,
+            unlabelled_min_points=args.unlabelled_points,
+        )
+        density: dict[str, dict[str, np.ndarray]] = {}
+        if args.predictions is not None:
+            from workbench.evaluate import load_predictions
+
+            preds, missing, _ = load_predictions(args.predictions, ids)
+            source = f"`{args.predictions}`" + (f" ({len(missing)} frames without a file)" if missing else "")
+        else:
+            preds, density = _run_model(args, dataset, ids)
+            source = f"detector run here ({args.checkpoint or args.preset or 'demo model'})"
+        frames = attribute_frames(
+            _frame_inputs(dataset, ids, preds, density), config, progress=not args.quiet, total=len(ids)
+        )
+        fps = false_positive_table(frames, config)
+        misses = miss_table(frames)
+        dap = delta_ap(frames, config)
+        counts = error_counts(frames, config)
+        info = {"data": args.data, "split": args.split, "frames": len(ids), "source": source}
+        errors_md = build_report(counts, dap, config, info)
+        listed = fps if args.top == 0 else fps.head(args.top)
+        from workbench.analysis.breakdown import to_markdown
+
+        show = listed[
+            [
+                "frame",
+                "category",
+                "score",
+                "error_type",
+                "best_iou",
+                "gt_category",
+                "distance",
+                "num_points",
+                "possibly_unlabelled",
+            ]
+        ]
+        report_md = (
+            f"{errors_md}\n## Top {len(listed)} false positives (of {len(fps)}; by score)\n\n"
+            f"{to_markdown(show.round(3)) if len(show) else '(none)'}\n\n"
+            f"Possibly unlabelled objects: {int(fps['possibly_unlabelled'].sum()) if len(fps) else 0}; "
+            f"misses: {len(misses)}.\n"
+        )
+        by_frame = {f.frame_id: f for f in frames}
+
+        @functools.lru_cache(maxsize=8)
+        def load_points(frame_id: str) -> np.ndarray:
+            return dataset.frame(frame_id).points
+
+        pngs: dict[str, bytes] = {}
+        if not args.no_figures:
+            pngs["delta_ap.png"] = _figure_png(plot_delta_ap(dap, config.classes))
+            for k, row in enumerate(listed.itertuples(index=False)):
+                r = listed.iloc[k]
+                fig = plot_fp_crop(r, load_points(row.frame), by_frame[row.frame])
+                pngs[f"gallery/{k:03d}_{row.frame}_{row.error_type}.png"] = _figure_png(fig)
+
+        out.mkdir(parents=True, exist_ok=True)
+        written = []
+        for name, df in (("false_positives.csv", fps), ("misses.csv", misses), ("delta_ap.csv", dap)):
+            with atomic_write(out / name) as f:
+                df.to_csv(f, index=False)
+            written.append(out / name)
+        for name, text in (("errors.md", errors_md), ("report.md", report_md)):
+            with atomic_write(out / name) as f:
+                f.write(text)
+            written.append(out / name)
+        if pngs:
+            (out / "gallery").mkdir(exist_ok=True)
+        for name, data in pngs.items():
+            with atomic_write(out / name, "wb") as f:
+                f.write(data)
+        if rrd is not None:
+            _log_rerun(rrd, listed, by_frame, load_points, config.classes)
+            written.append(rrd)
+        print(f"wrote {', '.join(str(p) for p in written)}" + (f" and {len(pngs)} PNGs" if pngs else ""))
+        print(counts.to_string(index=False))
+        return 0
+
+    return run_guarded(PROG, body)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
