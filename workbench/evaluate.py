@@ -49,6 +49,7 @@ __all__ = [
     "DEFAULT_IMAGE_SIZE",
     "Evaluation",
     "Predictor",
+    "add_data_arguments",
     "detections_to_kitti",
     "evaluate_split",
     "load_predictions",
@@ -410,8 +411,9 @@ def write_outputs(ev: Evaluation, out_dir: str | Path, *, figures: bool = True) 
 # ----------------------------------------------------------------------------------------------------------------------
 
 
-def _parser() -> ArgumentParser:
-    p = ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
+def add_data_arguments(p: ArgumentParser) -> None:
+    """``--data``, ``--split`` and the prediction source (``--predictions`` | ``--checkpoint`` | ``--preset``),
+    shared by the tools that score a split (``evaluate``, ``fp``)."""
     p.add_argument("--data", required=True, help="KITTI-layout dataset folder (holding training/ and ImageSets/)")
     p.add_argument("--split", default="val", help="ImageSets split name, or 'all' (default: val)")
     src = p.add_mutually_exclusive_group()
@@ -419,6 +421,11 @@ def _parser() -> ArgumentParser:
     src.add_argument("--checkpoint", help="run the detector from this checkpoint (default: the demo model)")
     src.add_argument("--preset", help="run the detector with a named preset (untrained weights)")
     p.add_argument("--device", default="cpu", help="device for the detector (cpu or cuda)")
+
+
+def _parser() -> ArgumentParser:
+    p = ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
+    add_data_arguments(p)
     p.add_argument("--out", required=True, help="output folder for metrics.csv, report.md and the figures")
     p.add_argument("--ids", help="evaluate only these frame ids (comma-separated; must be in the split)")
     p.add_argument("--frames-limit", type=int, help="evaluate only the first N frames of the split")

@@ -66,14 +66,10 @@ _BOX_COLS = ["x", "y", "z", "dx", "dy", "dz", "heading"]
 
 
 def _parser() -> ArgumentParser:
+    from workbench.evaluate import add_data_arguments
+
     p = ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
-    p.add_argument("--data", required=True, help="KITTI-layout dataset folder (holding training/ and ImageSets/)")
-    p.add_argument("--split", default="val", help="ImageSets split name, or 'all' (default: val)")
-    src = p.add_mutually_exclusive_group()
-    src.add_argument("--predictions", help="folder of KITTI result files <id>.txt (16 fields, score last)")
-    src.add_argument("--checkpoint", help="run the detector from this checkpoint (default: the demo model)")
-    src.add_argument("--preset", help="run the detector with a named preset (untrained weights)")
-    p.add_argument("--device", default="cpu", help="device for the detector (cpu or cuda)")
+    add_data_arguments(p)
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--top", type=int, default=20, help="false positives in the gallery / report / recording (0 = all)")
     p.add_argument("--rerun-save", help="also write a Rerun recording (.rrd) with one 'fp' step per listed FP")
