@@ -395,3 +395,10 @@ def test_periodic_validation_writes_kitti_ap(tiny_data: Path, tmp_path: Path) ->
     rows = (tmp_path / "v" / "val_log.csv").read_text().splitlines()
     assert rows[0] == "iteration,Car_3d_r40_moderate,Pedestrian_3d_r40_moderate,Cyclist_3d_r40_moderate"
     assert rows[1].startswith("2,") and 0.0 <= float(rows[1].split(",")[1]) <= 100.0
+
+
+def test_dataloader_workers_give_the_same_run(tiny_data: Path, tmp_path: Path) -> None:
+    tc = replace(_tc(2), augment=AugmentConfig(gt_sampling=False))
+    a = train(tiny_config(), tiny_data, tmp_path / "w0", tc, progress=False)
+    b = train(tiny_config(), tiny_data, tmp_path / "w2", replace(tc, num_workers=2), progress=False)
+    assert all(torch.equal(p, q) for p, q in zip(a.state_dict().values(), b.state_dict().values(), strict=True))
