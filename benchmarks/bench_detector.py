@@ -4,7 +4,8 @@ For each preset: per-stage wall time (median of ``--repeat`` eval forwards after
 (``torch.utils.flop_counter``; the sparse convolution's matmuls included), peak resident memory (each model in its own
 subprocess, ``ru_maxrss``), then the POP/Voxel latency ratio next to the FLOP ratio (the paper's GPU ratio is
 142 / 72 ms = 1.97), and the GFLOP/s that POP-Fuse and the BEV backbone reach as a fraction of this machine's dense
-matmul GFLOP/s measured in the same run (goal >= 60 %).
+matmul GFLOP/s measured in the same run (goal >= 60 %), and the pure-torch sparse convolution against spconv's CPU
+build at one thread where spconv imports (goal <= 1.5x its time).
 
 Run: ``python benchmarks/bench_detector.py [--frame FILE] [--presets a,b,...] [--repeat 3] [--threads 2]``.
 The frame defaults to the shipped simulated frame in ``assets/``.
@@ -94,6 +95,7 @@ def main() -> None:
     parser.add_argument("--presets", default="voxel_rcnn,pop_rcnn_v,voxel_rcnn_lite,pop_rcnn_v_lite")
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--no-spconv", action="store_true", help="skip the sparse-conv vs spconv comparison")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -144,6 +146,13 @@ def main() -> None:
             if t > 0 and f > 0:
                 g = f / t / 1e9
                 print(f"{name:<18} {stage:<9} {g:7.1f} GFLOP/s = {100 * g / mm:5.1f} % of dense matmul (goal >= 60 %)")
+    if not args.no_spconv:
+        # the VoxelBackBone8x stack, pure torch vs spconv's CPU build at one thread (where spconv imports), same run
+        print("\nsparse convolution, 1 thread (benchmarks/bench_sparse_conv.py):")
+        cmd = [sys.executable, str(Path(__file__).with_name("bench_sparse_conv.py")), "--threads", "1", "--iters", "3",
+               "--no-queries"]
+        out = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO)
+        print(out.stdout.strip() or out.stderr.strip().splitlines()[-1])
 
 
 if __name__ == "__main__":
