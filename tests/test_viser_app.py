@@ -1,0 +1,318 @@
+"""workbench.viser_app / workbench.serve, server side (no browser): layers, filters, RoI selection, binding, CLI."""
+
+from __future__ import annotations
+
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import psutil
+import pytest
+import torch
+from conftest import tiny_config
+
+from workbench.viser_app import LAYERS, ViewFrame, WorkbenchApp, box_segments, start_server
+
+
+@pytest.fixture(scope="module")
+def tiny_model():
+    """The conftest tiny POP-RCNN-V (every stage), untrained, all scores kept."""
+    from detector.model import PopRcnn
+
+    torch.manual_seed(0)
+    return PopRcnn(tiny_config(score_thresh=0.0)).eval()
+
+
+@pytest.fixture(scope="module")
+def kitti_root(tmp_path_factory: pytest.TempPathFactory, sim_frame) -> Path:
+    """The simulated KITTI frame 0 written in KITTI layout (points, labels, calibration)."""
+    from detector.data.sim.dataset import write_frame
+
+    root = tmp_path_factory.mktemp("kitti")
+    write_frame(root, sim_frame)
+    return root
+
+
+@pytest.fixture(scope="module")
+def view_frame(tiny_model, kitti_root: Path, sim_frame) -> ViewFrame:
+    """The simulated frame through the tiny model, with ground truth and TP/FP status."""
+    from workbench.inspect import frame_labels, resolve_frames
+
+    fr = resolve_frames(str(kitti_root / "training" / "velodyne" / f"{sim_frame.frame_id}.bin"),
+                        labels=None, calib=None, split="val", ids=None)[0]
+    out = tiny_model.detect(sim_frame.points, trace=True)
+    assert len(out.detections) >= 2, "the test needs at least two detections"
+    return ViewFrame(fr.name, out.trace, frame_labels(fr, out.detections, tiny_model.cfg.class_names))
+
+
+@pytest.fixture()
+def app(tiny_model, view_frame: ViewFrame):
+    a = WorkbenchApp(start_server(), [view_frame].__getitem__, 1, tiny_model.cfg.class_names, max_points=20000)
+    yield a
+    a.stop()
+
+
+def _scene_messages(app: WorkbenchApp) -> list[dict]:
+    """The scene state a newly connecting client would receive (viser's scene serializer, before encoding)."""
+    ser = app.server.get_scene_serializer()
+    return [d for _, d in ser._messages]
+
+
+def test_layers_exist_points_float32(app: WorkbenchApp, view_frame: ViewFrame) -> None:
+    msgs = _scene_messages(app)
+    names = {d.get("name") for d in msgs}
+    for expected in ("/points", "/voxels", "/sparse/1x", "/sparse/8x", "/proposals", "/gt", "/detections/d0"):
+        assert expected in names, expected
+    pc = next(d for d in msgs if d.get("name") == "/points" and d["type"] == "PointCloudMessage")
+    assert pc["props"]["precision"] == "float32"
+    assert app.layer_handles("points")[0].points.dtype == np.float32
+    assert app.layer_handles("points")[0].points.shape == (20000, 3)
+    n_det = len(view_frame.trace.detections)
+    assert len(app.layer_handles("detections")) == n_det
+    assert app.bev_image.image.shape[2] == 3 and app.rpn_image.image.shape[2] == 3
+    assert set(app.layer_boxes) == set(LAYERS)
+
+
+def test_layer_checkbox_sets_visibility(app: WorkbenchApp) -> None:
+    voxels = app.layer_handles("voxels")[0]
+    assert not voxels.visible
+    app.layer_boxes["voxels"].value = True  # fires on_update, as a browser change would
+    assert voxels.visible
+    app.layer_boxes["points"].value = False
+    assert not app.layer_handles("points")[0].visible
+    app.layer_boxes["detections"].value = False
+    assert app.visible_detections() == []
+    app.layer_boxes["detections"].value = True
+    assert len(app.visible_detections()) == len(app.layer_handles("detections"))
+
+
+def test_score_slider_and_class_filter(app: WorkbenchApp, view_frame: ViewFrame) -> None:
+    scores = view_frame.trace.detections.scores.numpy()
+    assert len(app.visible_detections()) == len(scores)
+    thr = float(np.sort(scores)[-2])  # keeps the best two (scores are distinct)
+    app.score_slider.value = round(thr - 1e-4, 4)
+    expected = [i for i, s in enumerate(scores) if s >= app.score_slider.value]
+    assert app.visible_detections() == expected and len(expected) < len(scores)
+    assert f"{len(expected)} of {len(scores)}" in app.count_info.content
+    app.score_slider.value = 0.0
+    app.class_dropdown.value = "Pedestrian"
+    labels = view_frame.trace.detections.labels.numpy()
+    assert app.visible_detections() == [i for i, lb in enumerate(labels) if lb == 2]
+    app.class_dropdown.value = "all"
+    assert len(app.visible_detections()) == len(scores)
+
+
+def test_click_selects_roi(app: WorkbenchApp, view_frame: ViewFrame) -> None:
+    box = app.layer_handles("detections")[1]
+    assert len(box._impl.click_cb) == 1  # the box is clickable (a browser click routes to this callback)
+    box._impl.click_cb[0].callback(None)  # what viser calls on a SceneNodeClickMessage for this box
+    assert app.selected == 1
+    tr = view_frame.trace
+    row = int(tr.detections.roi_index[1])
+    names = {h.name for h in app.layer_handles("roi")}
+    for k in range(len(tr.grid.levels)):
+        assert {f"/roi/grid/L{k}", f"/roi/fused/L{k}"} <= names
+    grid0 = next(h for h in app.layer_handles("roi") if h.name == "/roi/grid/L0")
+    np.testing.assert_allclose(grid0.points, tr.grid.levels[0].points[row].numpy(), atol=1e-5)
+    panel = app.roi_panel.content
+    assert f"RoI row {row}" in panel
+    assert f"{float(tr.detections.scores[1]):.3f}" in panel
+    assert f"points in box: **{int(tr.density.num_points[row])}**" in panel
+    assert f"{float(tr.density.distance[row]):.1f} m" in panel
+    app.select_detection(None)
+    assert app.layer_handles("roi") == [] and app.selected is None
+
+
+def test_tpfp_layer_and_fp_browser(tiny_model, view_frame: ViewFrame) -> None:
+    import pandas as pd
+
+    lab = view_frame.labels
+    assert lab is not None and lab.pred_status is not None
+    det = view_frame.trace.detections
+    fp = np.flatnonzero(lab.pred_status < 0)
+    assert fp.size, "the untrained model should give at least one false positive"
+    b = det.boxes.numpy()
+    table = pd.DataFrame({
+        "frame": [view_frame.name, "other"], "category": ["Car", "Car"], "score": [0.9, 0.5],
+        "error_type": ["Bkg", "Loc"],
+        **{c: [b[fp[0], j], 1.0] for j, c in enumerate(("x", "y", "z", "dx", "dy", "dz"))},
+        "heading": [b[fp[0], 6], 0.0],
+    })
+    frames = [view_frame, ViewFrame("other", view_frame.trace, None)]
+    app = WorkbenchApp(start_server(), frames.__getitem__, 2, tiny_model.cfg.class_names, fp_table=table,
+                       frame_names=[f.name for f in frames], max_points=5000)
+    try:
+        app.layer_boxes["tpfp"].value = True
+        seg = app.layer_handles("tpfp")[0]
+        assert seg.points.shape == (12 * len(det), 2, 3)
+        assert app.browse_fp(+1) == 0 and app.frame_index == 0
+        focus = app.layer_handles("fp_focus")[0]
+        np.testing.assert_allclose(focus.position, b[fp[0], :3], atol=1e-5)
+        assert "FP **1** / 2" in app.fp_panel.content and "Bkg" in app.fp_panel.content
+        assert app.browse_fp(+1) == 1 and app.frame_index == 1  # jumped to the other frame
+        assert int(app.frame_slider.value) == 1 and app.layer_handles("tpfp") == []  # no labels there
+        assert app.browse_fp(+1) == 0 and app.frame_index == 0  # wraps around
+        app.frame_slider.value = 1  # the frame slider loads the frame
+        assert app.frame_index == 1
+        assert app.toggle_play() and app.play_button.label == "pause"
+        deadline = time.time() + 5
+        while app.frame_index == 1 and time.time() < deadline:
+            time.sleep(0.05)
+        assert app.frame_index == 0  # advanced by the player
+        assert not app.toggle_play()
+    finally:
+        app.stop()
+
+
+def _listen_addrs(port: int) -> set[str]:
+    conns = psutil.net_connections("tcp")
+    return {c.laddr.ip for c in conns if c.status == psutil.CONN_LISTEN and c.laddr.port == port}
+
+
+def test_binds_localhost_free_port_and_two_side_by_side(tiny_model, view_frame: ViewFrame) -> None:
+    a = WorkbenchApp(start_server(), [view_frame].__getitem__, 1, tiny_model.cfg.class_names, max_points=2000)
+    b = WorkbenchApp(start_server(), [view_frame].__getitem__, 1, tiny_model.cfg.class_names, max_points=2000)
+    try:
+        pa, pb = a.server.get_port(), b.server.get_port()
+        assert pa != pb
+        for app, port in ((a, pa), (b, pb)):
+            assert _listen_addrs(port) == {"127.0.0.1"}
+            assert app.url == f"http://127.0.0.1:{port}"
+            with urllib.request.urlopen(app.url, timeout=10) as r:
+                assert r.status == 200 and b"<html" in r.read(4096).lower()
+    finally:
+        a.stop()
+        b.stop()
+    assert not _listen_addrs(pa) and not _listen_addrs(pb)  # stop() closes the ports
+
+
+def test_box_segments_edges() -> None:
+    seg = box_segments(torch.tensor([[1.0, 2.0, 3.0, 4.0, 2.0, 1.0, 0.0]]))
+    assert seg.shape == (12, 2, 3) and seg.dtype == np.float32
+    lengths = np.sort(np.linalg.norm(seg[:, 1] - seg[:, 0], axis=1))
+    np.testing.assert_allclose(lengths, [1] * 4 + [2] * 4 + [4] * 4, atol=1e-6)
+
+
+def _write_predictions(path: Path, frame) -> np.ndarray:
+    """KITTI results for ``frame``: one ground-truth car exactly (a TP) and a copy 30 m to the side (an FP);
+    returns the FP box."""
+    from detector.data.io import write_label
+    from detector.data.kitti import labels_to_lidar
+    from workbench.evaluate import detections_to_kitti
+
+    gt = labels_to_lidar(frame.objects, frame.calib)
+    car = gt.boxes[list(gt.names).index("Car")][None].astype(np.float64)
+    shifted = car.copy()
+    shifted[:, 1] += 30.0  # far from any object: a background false positive
+    boxes = np.concatenate([car, shifted])
+    write_label(path, detections_to_kitti(boxes, np.array([0.9, 0.8]), ["Car", "Car"], frame.calib))
+    return shifted[0]
+
+
+def test_serve_cli_runs_and_stops(tmp_path: Path, tiny_model, kitti_root: Path, sim_frame, capsys) -> None:
+    from detector.checkpoint import save_checkpoint
+    from detector.data.kitti import KittiDataset
+    from workbench.serve import main
+
+    ckpt = save_checkpoint(tiny_model, tmp_path / "tiny.safetensors")
+    frame = KittiDataset(kitti_root, split="all", part="training").frame(sim_frame.frame_id)
+    preds = tmp_path / "preds"
+    preds.mkdir()
+    _write_predictions(preds / f"{sim_frame.frame_id}.txt", frame)
+    stop = threading.Event()
+    rc: list[int] = []
+    t = threading.Thread(target=lambda: rc.append(main(
+        [str(kitti_root), "--split", "all", "--checkpoint", str(ckpt), "--predictions", str(preds),
+         "--max-points", "3000"], stop=stop)))
+    t.start()
+    try:
+        url = None
+        deadline = time.time() + 60
+        while url is None and time.time() < deadline and t.is_alive():
+            for line in capsys.readouterr().out.splitlines():
+                if line.startswith("serving the workbench at "):
+                    url = line.split()[4]
+            time.sleep(0.1)
+        assert url is not None and url.startswith("http://127.0.0.1:")
+        with urllib.request.urlopen(url, timeout=10) as r:
+            assert r.status == 200
+    finally:
+        stop.set()
+        t.join(timeout=30)
+    assert rc == [0]
+    port = int(url.rsplit(":", 1)[1])
+    assert not _listen_addrs(port)
+
+
+def test_fp_table_from_predictions(tmp_path: Path, kitti_root: Path, sim_frame) -> None:
+    from detector.data.kitti import KittiDataset
+    from workbench.inspect import resolve_frames
+    from workbench.viser_app import fp_table_from_predictions
+
+    frame = KittiDataset(kitti_root, split="all", part="training").frame(sim_frame.frame_id)
+    shifted = _write_predictions(tmp_path / f"{sim_frame.frame_id}.txt", frame)
+    inputs = resolve_frames(str(kitti_root), labels=None, calib=None, split="all", ids=None)
+    table = fp_table_from_predictions(inputs, str(tmp_path))
+    assert len(table) == 1
+    assert table.loc[0, "frame"] == sim_frame.frame_id and table.loc[0, "error_type"] == "Bkg"
+    np.testing.assert_allclose(table.loc[0, "y"], shifted[1], atol=0.05)
+
+
+def test_serve_cli_bad_input(capsys) -> None:
+    from workbench.serve import main
+
+    assert main(["/no/such/frame.bin"]) == 2
+    assert "no such file" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        main(["x.bin", "--port", "nope", "--bogus"])
+    assert e.value.code == 2
+    assert main(["/no/such/frame.bin", "--port", "99999"]) == 2
+
+
+def test_serve_process_ctrl_c_shuts_down_cleanly(tmp_path: Path, tiny_model, kitti_root: Path, sim_frame) -> None:
+    import signal
+    import subprocess
+    import sys
+
+    from detector.checkpoint import save_checkpoint
+
+    ckpt = save_checkpoint(tiny_model, tmp_path / "tiny.safetensors")
+    frame = kitti_root / "training" / "velodyne" / f"{sim_frame.frame_id}.bin"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "workbench.serve", str(frame), "--checkpoint", str(ckpt), "--max-points", "2000"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=Path(__file__).resolve().parents[1],
+    )
+    try:
+        url = None
+        assert proc.stdout is not None
+        for line in proc.stdout:  # the viser banner first, then our line
+            if line.startswith("serving the workbench at "):
+                url = line.split()[4]
+                break
+        assert url is not None, proc.stderr.read() if proc.stderr else ""
+        port = int(url.rsplit(":", 1)[1])
+        assert _listen_addrs(port) == {"127.0.0.1"}
+        proc.send_signal(signal.SIGINT)  # Ctrl-C
+        assert proc.wait(timeout=30) == 0
+        assert "stopping the server" in (proc.stderr.read() if proc.stderr else "")
+        assert not _listen_addrs(port)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_serve_ready_frames_for_notebooks(tiny_model, view_frame: ViewFrame) -> None:
+    from workbench.viser_app import serve
+
+    with pytest.raises(ValueError, match="class_names"):
+        serve([view_frame])
+    app = serve([view_frame, view_frame], class_names=tiny_model.cfg.class_names, max_points=1000)
+    try:
+        assert app.url.startswith("http://127.0.0.1:") and app.server.get_host() == "127.0.0.1"
+        assert app.num_frames == 2 and not app.frame_slider.disabled
+        assert app.layer_handles("points")[0].points.shape == (1000, 3)
+    finally:
+        app.stop()

@@ -1,0 +1,561 @@
+"""The browser workbench: every stage of a detector :class:`~detector.stages.Trace` in a viser scene, with controls.
+
+Scene tree (stable names, checked by the tests):
+
+======================  ==============================================================================================
+``/points``             input points (float32 on the wire), coloured by intensity
+``/voxels``             non-empty voxel centres, coloured by points per voxel
+``/sparse/{1x..8x}``    active sites of x_conv1..x_conv4 (PCA→RGB of their features)
+``/proposals``          RPN proposals (grey line segments)
+``/detections/d{i}``    final boxes (wireframe, class colours, clickable: a click selects the box's RoI)
+``/gt``                 ground truth (white line segments) when labels are known
+``/tpfp``               detections matched (green) / unmatched (red) to the ground truth
+``/roi/box``            the selected detection, highlighted
+``/roi/grid/L{k}``      POP-Pool grid points of the selected RoI, level k, coloured by pooled-feature norm
+``/roi/fused/L{k}``     the same points coloured by the norm of POP-Fuse's output
+``/fp_focus``           the false positive the FP browser points at
+======================  ==============================================================================================
+
+GUI: one visibility checkbox per layer (sets ``handle.visible``), a score-threshold slider and class dropdown that
+show/hide the detection boxes live, a frame slider with play/pause (directories and datasets), a markdown panel with
+the selected box's DADCS numbers, the BEV feature map and RPN heat map as images, and an FP browser (previous/next
+over a false-positive table, jumping to the frame and highlighting the box).
+
+From a notebook::
+
+    from workbench.viser_app import serve
+    app = serve("assets/kitti_sim/training/velodyne/000000.bin", preset="pop_rcnn_v_lite")
+    app.url              # open it, or app.server.scene.show() for a static snapshot
+    app.stop()
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch
+
+from detector.boxes import boxes_to_viser, corners
+from detector.stages import Trace
+from workbench.rerun_log import CLASS_COLORS, STATUS_COLORS, FrameLabels, _bev_image, _colormap, pca_rgb
+
+if TYPE_CHECKING:
+    import pandas as pd
+    import viser
+
+__all__ = ["LAYERS", "ViewFrame", "WorkbenchApp", "box_segments", "serve", "start_server"]
+
+SPARSE_NAMES = {"x_conv1": "1x", "x_conv2": "2x", "x_conv3": "4x", "x_conv4": "8x"}
+#: Layer groups with a visibility checkbox, and whether each starts visible.
+LAYERS: dict[str, bool] = {
+    "points": True,
+    "voxels": False,
+    "sparse/1x": False,
+    "sparse/2x": False,
+    "sparse/4x": False,
+    "sparse/8x": False,
+    "proposals": False,
+    "detections": True,
+    "gt": True,
+    "tpfp": False,
+    "roi": True,
+    "fp_focus": True,
+}
+_EDGES = np.array([(0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4), (0, 4), (1, 5), (2, 6), (3, 7)])
+
+
+@dataclass(frozen=True)
+class ViewFrame:
+    """One frame ready to show: its name, the detector trace and (optionally) ground truth with TP/FP status."""
+
+    name: str
+    trace: Trace
+    labels: FrameLabels | None = None
+
+
+def box_segments(boxes: torch.Tensor | np.ndarray) -> np.ndarray:
+    """(N, 7) boxes -> (N·12, 2, 3) float32 edge segments for ``scene.add_line_segments``."""
+    b = torch.as_tensor(np.asarray(boxes) if not isinstance(boxes, torch.Tensor) else boxes).double().reshape(-1, 7)
+    if b.shape[0] == 0:
+        return np.zeros((0, 2, 3), np.float32)
+    c = corners(b).numpy()  # (N, 8, 3)
+    return c[:, _EDGES].reshape(-1, 2, 3).astype(np.float32)
+
+
+def start_server(host: str = "127.0.0.1", port: int | None = None) -> viser.ViserServer:
+    """A viser server on ``host`` (127.0.0.1 by default, never viser's 0.0.0.0) and a free port unless one is given."""
+    import viser
+
+    from workbench.inspect import free_port
+
+    return viser.ViserServer(host=host, port=free_port(host) if port is None else port, verbose=False)
+
+
+class WorkbenchApp:
+    """The viser workbench over a sequence of frames (see the module docstring for the scene and the GUI).
+
+    Args:
+        server: the viser server to draw into (see :func:`start_server`).
+        load_frame: ``i -> ViewFrame`` for ``i`` in ``[0, num_frames)``; called when the frame slider moves.
+        num_frames: frames available.
+        class_names: the model's classes (label ``k`` is ``class_names[k - 1]``).
+        fp_table: optional false-positive table (:func:`workbench.analysis.false_positives.false_positive_table`
+            columns ``frame``, ``category``, ``score``, ``error_type``, ``x`` ... ``heading``) for the FP browser.
+        frame_names: name of each frame (to find the frame of an FP row); default: loaded on demand.
+        max_points: show at most this many input points (evenly strided), to keep software WebGL responsive.
+        title: shown at the top of the GUI.
+    """
+
+    def __init__(
+        self,
+        server: viser.ViserServer,
+        load_frame: Callable[[int], ViewFrame],
+        num_frames: int,
+        class_names: Sequence[str],
+        *,
+        fp_table: pd.DataFrame | None = None,
+        frame_names: Sequence[str] | None = None,
+        max_points: int | None = None,
+        title: str = "POP-RCNN workbench",
+    ) -> None:
+        if num_frames < 1:
+            raise ValueError("need at least one frame")
+        self.server = server
+        self.class_names = tuple(class_names)
+        self.num_frames = num_frames
+        self.frame_names = tuple(frame_names) if frame_names is not None else None
+        self.max_points = max_points
+        self.fp_table = fp_table.reset_index(drop=True) if fp_table is not None else None
+        self._load = load_frame
+        self._lock = threading.RLock()
+        self._layers: dict[str, list[Any]] = {k: [] for k in LAYERS}
+        self._det_handles: list[Any] = []
+        self.frame: ViewFrame | None = None
+        self.frame_index = -1
+        self.selected: int | None = None
+        self.fp_index = -1
+        self._playing = threading.Event()
+        self._stopped = threading.Event()
+        server.scene.set_up_direction("+z")
+        self._build_gui(title)
+        self.show_frame(0)
+        self._player = threading.Thread(target=self._play_loop, name="workbench-play", daemon=True)
+        self._player.start()
+
+    # ------------------------------------------------------------------------------------------------------ GUI
+
+    def _build_gui(self, title: str) -> None:
+        gui = self.server.gui
+        gui.add_markdown(f"**{title}**")
+        with gui.add_folder("Frame"):
+            self.frame_slider = gui.add_slider(
+                "frame", 0, max(self.num_frames - 1, 1), 1, 0, disabled=self.num_frames < 2
+            )
+            self.play_button = gui.add_button("play", disabled=self.num_frames < 2)
+            self.frame_info = gui.add_markdown("")
+        with gui.add_folder("Detections"):
+            self.score_slider = gui.add_slider("score ≥", 0.0, 1.0, 0.01, 0.0)
+            self.class_dropdown = gui.add_dropdown("class", ("all", *self.class_names), initial_value="all")
+            self.count_info = gui.add_markdown("")
+        with gui.add_folder("Layers"):
+            self.layer_boxes = {name: gui.add_checkbox(name, on) for name, on in LAYERS.items()}
+        with gui.add_folder("Selected RoI"):
+            self.roi_panel = gui.add_markdown("Click a detection box to select its RoI.")
+        with gui.add_folder("False positives", visible=self.fp_table is not None):
+            n_fp = 0 if self.fp_table is None else len(self.fp_table)
+            self.fp_prev = gui.add_button("previous FP", disabled=n_fp == 0)
+            self.fp_next = gui.add_button("next FP", disabled=n_fp == 0)
+            self.fp_panel = gui.add_markdown(f"{n_fp} false positives in the table")
+        with gui.add_folder("BEV", expand_by_default=False):
+            blank = np.zeros((8, 8, 3), np.uint8)
+            self.bev_image = gui.add_image(blank, label="BEV features (PCA)")
+            self.rpn_image = gui.add_image(blank, label="RPN scores")
+
+        self.frame_slider.on_update(lambda _: self.show_frame(int(self.frame_slider.value)))
+        self.play_button.on_click(lambda _: self.toggle_play())
+        self.score_slider.on_update(lambda _: self.apply_filter())
+        self.class_dropdown.on_update(lambda _: self.apply_filter())
+        for name, box in self.layer_boxes.items():
+            box.on_update(lambda _, name=name: self._apply_layer(name))
+        self.fp_next.on_click(lambda _: self.browse_fp(+1))
+        self.fp_prev.on_click(lambda _: self.browse_fp(-1))
+
+    def _apply_layer(self, name: str) -> None:
+        with self._lock:
+            if name == "detections":
+                self.apply_filter()
+                return
+            on = bool(self.layer_boxes[name].value)
+            for h in self._layers[name]:
+                h.visible = on
+
+    # ------------------------------------------------------------------------------------------------------ frames
+
+    def _clear(self) -> None:
+        for handles in self._layers.values():
+            for h in handles:
+                h.remove()
+            handles.clear()
+        self._det_handles = []
+
+    def _add(self, layer: str, handle: Any) -> Any:
+        handle.visible = bool(self.layer_boxes[layer].value)
+        self._layers[layer].append(handle)
+        return handle
+
+    def show_frame(self, index: int) -> None:
+        """Load frame ``index`` and rebuild every layer (keeps the thresholds; clears the RoI selection)."""
+        with self._lock:
+            if not 0 <= index < self.num_frames:
+                raise IndexError(f"frame {index} outside [0, {self.num_frames})")
+            if index == self.frame_index:
+                return
+            frame = self._load(index)
+            self.frame, self.frame_index, self.selected = frame, index, None
+            if int(self.frame_slider.value) != index:
+                self.frame_slider.value = index  # fires on_update, which returns at once (same index)
+            with self.server.atomic():
+                self._clear()
+                self._draw(frame)
+            self.apply_filter()
+            self.select_detection(None)
+
+    def _draw(self, frame: ViewFrame) -> None:
+        scene, tr = self.server.scene, frame.trace
+        pts = tr.points.frame_points(0).detach().cpu().numpy()
+        if self.max_points is not None and len(pts) > self.max_points:
+            pts = pts[np.linspace(0, len(pts) - 1, self.max_points).astype(np.int64)]
+        inten = pts[:, 3] if pts.shape[1] > 3 else np.zeros(len(pts))
+        hi = float(np.percentile(inten, 98)) if len(inten) else 1.0
+        self._add(
+            "points",
+            scene.add_point_cloud(
+                "/points",
+                np.ascontiguousarray(pts[:, :3], np.float32),
+                _colormap(inten, "plasma", 0.0, max(hi, 1e-3)),
+                point_size=0.06,
+                precision="float32",
+            ),
+        )
+        vx = tr.voxels
+        sel = vx.coords[:, 0] == 0
+        vc = vx.centers()[sel].cpu().numpy().astype(np.float32)
+        self._add(
+            "voxels",
+            scene.add_point_cloud(
+                "/voxels", vc, _colormap(vx.num_points[sel].cpu().numpy(), "viridis", 1, 5),
+                point_size=float(vx.voxel_size[0]), precision="float32",
+            ),
+        )
+        for name, short in SPARSE_NAMES.items():
+            st = tr.sparse.levels[name]
+            m = st.indices[:, 0] == 0
+            xyz = tr.sparse.centers(name)[m].detach().cpu().numpy().astype(np.float32)
+            self._add(
+                f"sparse/{short}",
+                scene.add_point_cloud(
+                    f"/sparse/{short}", xyz, pca_rgb(st.features[m]),
+                    point_size=float(tr.sparse.voxel_size[0] * tr.sparse.strides[name]), precision="float32",
+                ),
+            )
+        pm = tr.proposals.mask[0]
+        self._add(
+            "proposals",
+            scene.add_line_segments("/proposals", box_segments(tr.proposals.rois[0][pm].cpu()), (150, 150, 150),
+                                    thickness=2.0, thickness_units="screen"),
+        )
+        det = tr.detections.frame(0)
+        if len(det):
+            pos, dims, wxyz = boxes_to_viser(det.boxes.cpu())
+            for i in range(len(det)):
+                name = self.class_names[int(det.labels[i]) - 1]
+                h = scene.add_box(
+                    f"/detections/d{i}", color=CLASS_COLORS.get(name, (200, 200, 200)), dimensions=dims[i],
+                    wireframe=True, wxyz=wxyz[i], position=pos[i],
+                )
+                h.on_click(lambda _, i=i: self.select_detection(i))
+                self._layers["detections"].append(h)
+                self._det_handles.append(h)
+        if frame.labels is not None:
+            self._add(
+                "gt", scene.add_line_segments("/gt", box_segments(frame.labels.boxes), (255, 255, 255),
+                                              thickness=2.0, thickness_units="screen"),
+            )
+        self._draw_images(tr)
+        names = "" if self.frame_names is None else f" (`{self.frame_names[self.frame_index]}`)"
+        self.frame_info.content = f"frame **{self.frame_index}** / {self.num_frames}{names}: {frame.name}"
+
+    def _draw_images(self, tr: Trace) -> None:
+        bev = tr.bev.features[0].detach().float().cpu()
+        c, h, w = bev.shape
+        self.bev_image.image = _bev_image(pca_rgb(bev.reshape(c, -1).T).reshape(h, w, 3))
+        score = tr.proposals.score_map[0].detach().cpu().numpy()
+        lo, hi = (float(score.min()), float(score.max())) if score.size else (0.0, 1.0)
+        self.rpn_image.image = _bev_image(_colormap(score, "magma", lo, max(hi, lo + 1e-6)).reshape(h, w, 3))
+
+    # ------------------------------------------------------------------------------------------------------ filter
+
+    def detection_mask(self) -> np.ndarray:
+        """(K,) bool: detections of the current frame passing the score threshold and the class filter."""
+        assert self.frame is not None
+        det = self.frame.trace.detections.frame(0)
+        keep = det.scores.cpu().numpy() >= float(self.score_slider.value)
+        cls = self.class_dropdown.value
+        if cls != "all":
+            keep &= det.labels.cpu().numpy() == self.class_names.index(cls) + 1
+        return keep
+
+    def visible_detections(self) -> list[int]:
+        """Indices of the detection boxes whose handle is visible right now (what the browser draws)."""
+        return [i for i, h in enumerate(self._det_handles) if h.visible]
+
+    def apply_filter(self) -> None:
+        """Show the detection boxes (and the TP/FP layer) that pass the score threshold and class filter."""
+        with self._lock:
+            if self.frame is None:
+                return
+            keep = self.detection_mask()
+            on = bool(self.layer_boxes["detections"].value)
+            for h, k in zip(self._det_handles, keep, strict=True):
+                h.visible = on and bool(k)
+            for h in self._layers["tpfp"]:
+                h.remove()
+            self._layers["tpfp"].clear()
+            lab = self.frame.labels
+            if lab is not None and lab.pred_status is not None and len(keep):
+                boxes = self.frame.trace.detections.frame(0).boxes.cpu()
+                seg, col = [], []
+                for matched, color in ((lab.pred_status >= 0, STATUS_COLORS["tp"]), (lab.pred_status < 0,
+                                                                                        STATUS_COLORS["fp"])):
+                    s = box_segments(boxes[torch.as_tensor(matched & keep)])
+                    seg.append(s)
+                    col.append(np.tile(np.array(color, np.uint8), (len(s), 2, 1)))
+                self._add("tpfp", self.server.scene.add_line_segments(
+                    "/tpfp", np.concatenate(seg), np.concatenate(col), thickness=4.0, thickness_units="screen"))
+            n = len(self.visible_detections())
+            self.count_info.content = f"{n} of {len(keep)} detections shown"
+
+    # ------------------------------------------------------------------------------------------------------ RoI
+
+    def select_detection(self, index: int | None) -> None:
+        """Select detection ``index`` of the current frame (what a click on its box does); None clears the selection.
+
+        Draws the POP-Pool grid levels (``/roi/grid/L{k}``) and POP-Fuse outputs (``/roi/fused/L{k}``) of its RoI, a
+        highlight box, and fills the RoI panel with the box's DADCS numbers and score.
+        """
+        with self._lock:
+            for h in self._layers["roi"]:
+                h.remove()
+            self._layers["roi"].clear()
+            if index is None or self.frame is None:
+                self.roi_panel.content = "Click a detection box to select its RoI."
+                self.selected = None
+                return
+            tr = self.frame.trace
+            det = tr.detections.frame(0)
+            if not 0 <= index < len(det):
+                raise IndexError(f"detection {index} outside [0, {len(det)})")
+            row = int(det.roi_index[index])
+            scene = self.server.scene
+            for k, lv in enumerate(tr.grid.levels):
+                p = lv.points[row].detach().cpu().numpy().astype(np.float32)
+                col = _colormap(lv.features[row].detach().norm(dim=1).cpu().numpy(), "turbo")
+                col[lv.empty[row].cpu().numpy()] = (90, 90, 90)
+                size = 0.08 + 0.04 * k
+                self._add("roi", scene.add_point_cloud(f"/roi/grid/L{k}", p, col, point_size=size, precision="float32"))
+                fused = tr.fused.levels[k][row].detach().reshape(p.shape[0], -1).norm(dim=1).cpu().numpy()
+                fh = scene.add_point_cloud(
+                    f"/roi/fused/L{k}", p + np.float32([0, 0, 0.02]), _colormap(fused, "plasma"),
+                    point_size=size, precision="float32",
+                )
+                self._add("roi", fh)
+            pos, dims, wxyz = boxes_to_viser(det.boxes[index : index + 1].cpu())
+            self._add("roi", scene.add_box("/roi/box", color=(255, 255, 0), dimensions=dims[0] * 1.05,
+                                           wireframe=True, wxyz=wxyz[0], position=pos[0]))
+            d = tr.density
+            name = self.class_names[int(det.labels[index]) - 1]
+            dens = d.density[row].cpu().numpy().reshape(-1)
+            status = ""
+            lab = self.frame.labels
+            if lab is not None and lab.pred_status is not None:
+                status = f"\n- vs ground truth: **{'TP' if lab.pred_status[index] >= 0 else 'FP'}**"
+            self.roi_panel.content = (
+                f"**detection {index}** ({name}), RoI row {row}\n\n"
+                f"- score: **{float(det.scores[index]):.3f}** (logit {float(d.logits[row]):.3f})\n"
+                f"- points in box: **{int(d.num_points[row])}**\n"
+                f"- distance: **{float(d.distance[row]):.1f} m**\n"
+                f"- density feature: {', '.join(f'{v:.3f}' for v in dens) or '-'}\n"
+                f"- grid levels: {', '.join(f'{lv.source} {lv.grid_shape}' for lv in tr.grid.levels)}" + status
+            )
+            self.selected = index  # last: a reader polling ``selected`` sees the layers and panel complete
+
+    # ------------------------------------------------------------------------------------------------------ FP mode
+
+    def browse_fp(self, step: int) -> int:
+        """Move the FP browser by ``step`` rows of the FP table: jump to that row's frame and highlight its box.
+
+        Returns:
+            The table row now shown (-1 without a table or rows).
+        """
+        with self._lock:
+            if self.fp_table is None or len(self.fp_table) == 0:
+                return -1
+            self.fp_index = (self.fp_index + step) % len(self.fp_table)
+            row = self.fp_table.iloc[self.fp_index]
+            frame_id = str(row["frame"])
+            if self.frame_names is not None and frame_id in self.frame_names:
+                self.show_frame(self.frame_names.index(frame_id))
+            for h in self._layers["fp_focus"]:
+                h.remove()
+            self._layers["fp_focus"].clear()
+            box = torch.tensor([[float(row[c]) for c in ("x", "y", "z", "dx", "dy", "dz", "heading")]])
+            pos, dims, wxyz = boxes_to_viser(box)
+            self._add("fp_focus", self.server.scene.add_box(
+                "/fp_focus", color=(255, 0, 0), dimensions=dims[0] * 1.1, wireframe=True, wxyz=wxyz[0], position=pos[0]
+            ))
+            for client in self.server.get_clients().values():
+                client.camera.look_at = pos[0].astype(np.float64)
+                client.camera.position = (pos[0] + np.array([-12.0, 0.0, 10.0])).astype(np.float64)
+            self.fp_panel.content = (
+                f"FP **{self.fp_index + 1}** / {len(self.fp_table)}: frame `{frame_id}`, {row['category']} "
+                f"score {float(row['score']):.3f}, **{row['error_type']}**"
+                + (f", best IoU {float(row['best_iou']):.2f}" if "best_iou" in row else "")
+            )
+            return self.fp_index
+
+    # ------------------------------------------------------------------------------------------------------ play
+
+    def toggle_play(self) -> bool:
+        """Start/stop advancing the frame slider once a second; returns whether it is playing now."""
+        if self._playing.is_set():
+            self._playing.clear()
+        else:
+            self._playing.set()
+        self.play_button.label = "pause" if self._playing.is_set() else "play"
+        return self._playing.is_set()
+
+    def _play_loop(self) -> None:
+        while not self._stopped.is_set():
+            if self._playing.wait(timeout=0.5) and not self._stopped.is_set():
+                try:
+                    self.show_frame((self.frame_index + 1) % self.num_frames)
+                except Exception as e:  # a frame that fails to load stops the player, visibly, not the server
+                    self._playing.clear()
+                    self.play_button.label = "play"
+                    self.frame_info.content = f"playing stopped: {type(e).__name__}: {str(e)[:200]}"
+                self._stopped.wait(1.0)
+
+    # ------------------------------------------------------------------------------------------------------ misc
+
+    @property
+    def url(self) -> str:
+        """Where to open the app."""
+        host = self.server.get_host()
+        return f"http://{'127.0.0.1' if host in ('0.0.0.0', '::') else host}:{self.server.get_port()}"
+
+    def layer_handles(self, name: str) -> list[Any]:
+        """Scene handles of a layer group (see :data:`LAYERS`)."""
+        return list(self._layers[name])
+
+    def stop(self) -> None:
+        """Stop playing and shut the server down (closes the port)."""
+        self._stopped.set()
+        self._playing.set()
+        self._player.join(timeout=5)
+        self.server.stop()
+
+
+def serve(
+    target: str | Sequence[ViewFrame],
+    *,
+    checkpoint: str | None = None,
+    preset: str | None = None,
+    predictions: str | None = None,
+    host: str = "127.0.0.1",
+    port: int | None = None,
+    class_names: Sequence[str] | None = None,
+    max_points: int | None = 120_000,
+    device: str = "cpu",
+    split: str = "val",
+) -> WorkbenchApp:
+    """Start the workbench and return it (``app.server`` is the viser server, ``app.url`` where to open it).
+
+    Args:
+        target: a point file, folder of point files or KITTI dataset root (the detector runs here, frame by frame,
+            with its trace), or ready :class:`ViewFrame` objects (then ``class_names`` is required).
+        checkpoint: model checkpoint (see :func:`workbench.inspect.resolve_model`).
+        preset: preset name (untrained weights), or with ``checkpoint`` the architecture to load into.
+        predictions: folder of KITTI result files ``<id>.txt``: their false positives (against the frames' labels)
+            feed the FP browser.
+        host: address to bind (127.0.0.1 by default).
+        port: port (a free one by default).
+        class_names: classes of ready-made frames.
+        max_points: input points shown per frame at most.
+        device: where the detector runs.
+        split: ImageSets split of a dataset root.
+    """
+    from functools import lru_cache
+
+    from detector.data.io import read_points
+    from workbench.inspect import frame_labels, resolve_frames, resolve_model
+
+    if not isinstance(target, str):
+        frames = list(target)
+        if class_names is None:
+            raise ValueError("class_names is required with ready-made frames")
+        server = start_server(host, port)
+        return WorkbenchApp(server, frames.__getitem__, len(frames), class_names,
+                            frame_names=[f.name for f in frames], max_points=max_points)
+    inputs = resolve_frames(target, labels=None, calib=None, split=split, ids=None)
+    model, warning = resolve_model(checkpoint, preset, device)
+    if warning:
+        print(f"WARNING: {warning}", file=sys.stderr)
+    names = model.cfg.class_names
+
+    @lru_cache(maxsize=4)
+    def load(i: int) -> ViewFrame:
+        fr = inputs[i]
+        out = model.detect(read_points(fr.points).points, trace=True)
+        assert out.trace is not None
+        return ViewFrame(fr.name, out.trace, frame_labels(fr, out.detections, names))
+
+    fp = fp_table_from_predictions(inputs, predictions) if predictions else None
+    server = start_server(host, port)
+    try:
+        return WorkbenchApp(server, load, len(inputs), names, fp_table=fp, frame_names=[f.name for f in inputs],
+                            max_points=max_points, title=f"POP-RCNN workbench — {model.cfg.name}")
+    except BaseException:
+        server.stop()
+        raise
+
+
+def fp_table_from_predictions(inputs: Sequence[Any], pred_dir: str) -> pd.DataFrame:
+    """The false-positive table of KITTI result files against the labels of ``inputs`` (:class:`FrameInput` list).
+
+    Frames without a label or calibration file are left out.
+    """
+    from detector.cli import UsageError
+    from detector.data.io import read_calib, read_label, read_points
+    from detector.data.kitti import labels_to_lidar
+    from workbench.analysis import false_positives as fpa
+    from workbench.evaluate import load_predictions
+
+    labelled = [f for f in inputs if f.label is not None and f.calib is not None]
+    if not labelled:
+        raise UsageError("--predictions needs frames with labels and calibration (a KITTI-layout dataset)")
+    preds, _missing, _ = load_predictions(pred_dir, [f.name for f in labelled])
+    rows = []
+    for f in labelled:
+        calib = read_calib(f.calib)
+        gt = labels_to_lidar(read_label(f.label), calib)
+        det = labels_to_lidar(preds.get(f.name, []), calib)
+        scores = np.array([o.score for o in det.objects], np.float64)
+        rows.append(fpa.FrameInput(f.name, gt.boxes, gt.names, det.boxes, det.names, scores,
+                                   read_points(f.points).points))
+    return fpa.false_positive_table(fpa.attribute_frames(rows))
+
