@@ -305,7 +305,13 @@ def log_trace(
     dfeat = dens.density[rows].cpu().numpy()
     names = [class_names[int(lb) - 1] for lb in dlabels]
     text = [f"{n} {s:.2f} n={int(c)} {d:.1f}m" for n, s, c, d in zip(names, dscores, npts, dist, strict=True)]
-    log("world/detections", boxes3d(dboxes, labels=text, class_ids=dlabels.astype(np.int64), radius=0.04), len(dboxes))
+    # labels on screen only while they stay readable; with more boxes they show on hover and in the DADCS table
+    show = len(dboxes) <= 12
+    log(
+        "world/detections",
+        boxes3d(dboxes, labels=text, class_ids=dlabels.astype(np.int64), radius=0.04, show_labels=show),
+        len(dboxes),
+    )
 
     table = [
         "| # | class | score | points in box | distance (m) | density feature | RoI |",
