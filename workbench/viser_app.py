@@ -88,7 +88,8 @@ def box_segments(boxes: torch.Tensor | np.ndarray) -> np.ndarray:
 
 
 def start_server(host: str = "127.0.0.1", port: int | None = None) -> viser.ViserServer:
-    """A viser server on ``host`` (127.0.0.1 by default, never viser's 0.0.0.0) and a free port unless one is given."""
+    """A viser server on ``host`` (127.0.0.1 by default, not viser's all-interfaces default) and a free port unless one
+    is given."""
     import viser
 
     from workbench.inspect import free_port
@@ -248,8 +249,11 @@ class WorkbenchApp:
         self._add(
             "voxels",
             scene.add_point_cloud(
-                "/voxels", vc, _colormap(vx.num_points[sel].cpu().numpy(), "viridis", 1, 5),
-                point_size=float(vx.voxel_size[0]), precision="float32",
+                "/voxels",
+                vc,
+                _colormap(vx.num_points[sel].cpu().numpy(), "viridis", 1, 5),
+                point_size=float(vx.voxel_size[0]),
+                precision="float32",
             ),
         )
         for name, short in SPARSE_NAMES.items():
@@ -259,15 +263,23 @@ class WorkbenchApp:
             self._add(
                 f"sparse/{short}",
                 scene.add_point_cloud(
-                    f"/sparse/{short}", xyz, pca_rgb(st.features[m]),
-                    point_size=float(tr.sparse.voxel_size[0] * tr.sparse.strides[name]), precision="float32",
+                    f"/sparse/{short}",
+                    xyz,
+                    pca_rgb(st.features[m]),
+                    point_size=float(tr.sparse.voxel_size[0] * tr.sparse.strides[name]),
+                    precision="float32",
                 ),
             )
         pm = tr.proposals.mask[0]
         self._add(
             "proposals",
-            scene.add_line_segments("/proposals", box_segments(tr.proposals.rois[0][pm].cpu()), (150, 150, 150),
-                                    thickness=2.0, thickness_units="screen"),
+            scene.add_line_segments(
+                "/proposals",
+                box_segments(tr.proposals.rois[0][pm].cpu()),
+                (150, 150, 150),
+                thickness=2.0,
+                thickness_units="screen",
+            ),
         )
         det = tr.detections.frame(0)
         if len(det):
@@ -275,16 +287,22 @@ class WorkbenchApp:
             for i in range(len(det)):
                 name = self.class_names[int(det.labels[i]) - 1]
                 h = scene.add_box(
-                    f"/detections/d{i}", color=CLASS_COLORS.get(name, (200, 200, 200)), dimensions=dims[i],
-                    wireframe=True, wxyz=wxyz[i], position=pos[i],
+                    f"/detections/d{i}",
+                    color=CLASS_COLORS.get(name, (200, 200, 200)),
+                    dimensions=dims[i],
+                    wireframe=True,
+                    wxyz=wxyz[i],
+                    position=pos[i],
                 )
                 h.on_click(lambda _, i=i: self.select_detection(i))
                 self._layers["detections"].append(h)
                 self._det_handles.append(h)
         if frame.labels is not None:
             self._add(
-                "gt", scene.add_line_segments("/gt", box_segments(frame.labels.boxes), (255, 255, 255),
-                                              thickness=2.0, thickness_units="screen"),
+                "gt",
+                scene.add_line_segments(
+                    "/gt", box_segments(frame.labels.boxes), (255, 255, 255), thickness=2.0, thickness_units="screen"
+                ),
             )
         self._draw_images(tr)
         names = "" if self.frame_names is None else f" (`{self.frame_names[self.frame_index]}`)"
@@ -330,13 +348,19 @@ class WorkbenchApp:
             if lab is not None and lab.pred_status is not None and len(keep):
                 boxes = self.frame.trace.detections.frame(0).boxes.cpu()
                 seg, col = [], []
-                for matched, color in ((lab.pred_status >= 0, STATUS_COLORS["tp"]), (lab.pred_status < 0,
-                                                                                        STATUS_COLORS["fp"])):
+                for matched, color in (
+                    (lab.pred_status >= 0, STATUS_COLORS["tp"]),
+                    (lab.pred_status < 0, STATUS_COLORS["fp"]),
+                ):
                     s = box_segments(boxes[torch.as_tensor(matched & keep)])
                     seg.append(s)
                     col.append(np.tile(np.array(color, np.uint8), (len(s), 2, 1)))
-                self._add("tpfp", self.server.scene.add_line_segments(
-                    "/tpfp", np.concatenate(seg), np.concatenate(col), thickness=4.0, thickness_units="screen"))
+                self._add(
+                    "tpfp",
+                    self.server.scene.add_line_segments(
+                        "/tpfp", np.concatenate(seg), np.concatenate(col), thickness=4.0, thickness_units="screen"
+                    ),
+                )
             n = len(self.visible_detections())
             self.count_info.content = f"{n} of {len(keep)} detections shown"
 
@@ -370,13 +394,25 @@ class WorkbenchApp:
                 self._add("roi", scene.add_point_cloud(f"/roi/grid/L{k}", p, col, point_size=size, precision="float32"))
                 fused = tr.fused.levels[k][row].detach().reshape(p.shape[0], -1).norm(dim=1).cpu().numpy()
                 fh = scene.add_point_cloud(
-                    f"/roi/fused/L{k}", p + np.float32([0, 0, 0.02]), _colormap(fused, "plasma"),
-                    point_size=size, precision="float32",
+                    f"/roi/fused/L{k}",
+                    p + np.float32([0, 0, 0.02]),
+                    _colormap(fused, "plasma"),
+                    point_size=size,
+                    precision="float32",
                 )
                 self._add("roi", fh)
             pos, dims, wxyz = boxes_to_viser(det.boxes[index : index + 1].cpu())
-            self._add("roi", scene.add_box("/roi/box", color=(255, 255, 0), dimensions=dims[0] * 1.05,
-                                           wireframe=True, wxyz=wxyz[0], position=pos[0]))
+            self._add(
+                "roi",
+                scene.add_box(
+                    "/roi/box",
+                    color=(255, 255, 0),
+                    dimensions=dims[0] * 1.05,
+                    wireframe=True,
+                    wxyz=wxyz[0],
+                    position=pos[0],
+                ),
+            )
             d = tr.density
             name = self.class_names[int(det.labels[index]) - 1]
             dens = d.density[row].cpu().numpy().reshape(-1)
@@ -415,9 +451,17 @@ class WorkbenchApp:
             self._layers["fp_focus"].clear()
             box = torch.tensor([[float(row[c]) for c in ("x", "y", "z", "dx", "dy", "dz", "heading")]])
             pos, dims, wxyz = boxes_to_viser(box)
-            self._add("fp_focus", self.server.scene.add_box(
-                "/fp_focus", color=(255, 0, 0), dimensions=dims[0] * 1.1, wireframe=True, wxyz=wxyz[0], position=pos[0]
-            ))
+            self._add(
+                "fp_focus",
+                self.server.scene.add_box(
+                    "/fp_focus",
+                    color=(255, 0, 0),
+                    dimensions=dims[0] * 1.1,
+                    wireframe=True,
+                    wxyz=wxyz[0],
+                    position=pos[0],
+                ),
+            )
             for client in self.server.get_clients().values():
                 client.camera.look_at = pos[0].astype(np.float64)
                 client.camera.position = (pos[0] + np.array([-12.0, 0.0, 10.0])).astype(np.float64)
@@ -455,8 +499,14 @@ class WorkbenchApp:
     @property
     def url(self) -> str:
         """Where to open the app."""
+        import ipaddress
+
         host = self.server.get_host()
-        return f"http://{'127.0.0.1' if host in ('0.0.0.0', '::') else host}:{self.server.get_port()}"
+        try:
+            unspecified = ipaddress.ip_address(host).is_unspecified  # bound to all interfaces: open it via loopback
+        except ValueError:
+            unspecified = False
+        return f"http://{'127.0.0.1' if unspecified else host}:{self.server.get_port()}"
 
     def layer_handles(self, name: str) -> list[Any]:
         """Scene handles of a layer group (see :data:`LAYERS`)."""
@@ -509,8 +559,14 @@ def serve(
         if class_names is None:
             raise ValueError("class_names is required with ready-made frames")
         server = start_server(host, port)
-        return WorkbenchApp(server, frames.__getitem__, len(frames), class_names,
-                            frame_names=[f.name for f in frames], max_points=max_points)
+        return WorkbenchApp(
+            server,
+            frames.__getitem__,
+            len(frames),
+            class_names,
+            frame_names=[f.name for f in frames],
+            max_points=max_points,
+        )
     inputs = resolve_frames(target, labels=None, calib=None, split=split, ids=None)
     model, warning = resolve_model(checkpoint, preset, device)
     if warning:
@@ -527,8 +583,16 @@ def serve(
     fp = fp_table_from_predictions(inputs, predictions) if predictions else None
     server = start_server(host, port)
     try:
-        return WorkbenchApp(server, load, len(inputs), names, fp_table=fp, frame_names=[f.name for f in inputs],
-                            max_points=max_points, title=f"POP-RCNN workbench — {model.cfg.name}")
+        return WorkbenchApp(
+            server,
+            load,
+            len(inputs),
+            names,
+            fp_table=fp,
+            frame_names=[f.name for f in inputs],
+            max_points=max_points,
+            title=f"POP-RCNN workbench — {model.cfg.name}",
+        )
     except BaseException:
         server.stop()
         raise
@@ -555,7 +619,7 @@ def fp_table_from_predictions(inputs: Sequence[Any], pred_dir: str) -> pd.DataFr
         gt = labels_to_lidar(read_label(f.label), calib)
         det = labels_to_lidar(preds.get(f.name, []), calib)
         scores = np.array([o.score for o in det.objects], np.float64)
-        rows.append(fpa.FrameInput(f.name, gt.boxes, gt.names, det.boxes, det.names, scores,
-                                   read_points(f.points).points))
+        rows.append(
+            fpa.FrameInput(f.name, gt.boxes, gt.names, det.boxes, det.names, scores, read_points(f.points).points)
+        )
     return fpa.false_positive_table(fpa.attribute_frames(rows))
-
