@@ -21,21 +21,11 @@ import torch
 
 from detector.data.io import read_points
 from detector.model import load_model
-from workbench.viser_app import ViewFrame, WorkbenchApp, start_server
+from workbench.viser_app import CHROMIUM, CHROMIUM_ARGS, ViewFrame, WorkbenchApp, start_server
 
 REPO = Path(__file__).resolve().parents[1]
 REAL = REPO.parent / "shared" / "data" / "kitti" / "training" / "velodyne" / "000001.bin"
 ASSET = REPO / "assets" / "kitti_sim" / "training" / "velodyne" / "000000.bin"
-ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
 
 
 def drawn_fraction(png: bytes) -> float:
@@ -73,7 +63,7 @@ def main() -> None:
     size = len(app.server.get_scene_serializer().serialize())
     try:
         with sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path="/usr/bin/chromium", args=ARGS, headless=True)
+            browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=list(CHROMIUM_ARGS), headless=True)
             page = browser.new_page(viewport={"width": 1280, "height": 800})
             page.goto(app.url)
             page.wait_for_selector("canvas", timeout=args.timeout * 1000)

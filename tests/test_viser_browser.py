@@ -9,26 +9,14 @@ from __future__ import annotations
 import io
 import time
 from collections.abc import Callable, Iterator
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 from conftest import tiny_config
 
-from workbench.viser_app import LAYERS, ViewFrame, WorkbenchApp, start_server
+from workbench.viser_app import CHROMIUM, CHROMIUM_ARGS, LAYERS, ViewFrame, WorkbenchApp, start_server
 
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
 VIEW = {"width": 1024, "height": 700}
 SCENE_WIDTH = 660  # left part of the page: the 3D canvas without the GUI panel floating on the right
 
@@ -61,7 +49,7 @@ def browser_app() -> Iterator[tuple[WorkbenchApp, object]]:
     pw = sync_api.sync_playwright().start()
     browser = None
     try:
-        browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS, headless=True)
+        browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=list(CHROMIUM_ARGS), headless=True)
         page = browser.new_page(viewport=VIEW)
         page.goto(app.url)
         page.wait_for_selector("canvas", timeout=30000)

@@ -57,6 +57,7 @@ __all__ = [
     "predict_split",
     "project_boxes_to_image",
     "read_predictions",
+    "select_ids",
     "write_outputs",
 ]
 
@@ -423,6 +424,22 @@ def add_data_arguments(p: ArgumentParser) -> None:
     p.add_argument("--device", default="cpu", help="device for the detector (cpu or cuda)")
 
 
+def select_ids(args: Any, dataset: KittiDataset) -> list[str]:
+    """The frames of ``dataset`` chosen by ``--ids`` (comma-separated, in the split) and ``--frames-limit``."""
+    ids = list(dataset.ids)
+    if args.ids:
+        wanted = list(dict.fromkeys(i.strip() for i in args.ids.split(",") if i.strip()))
+        unknown = [i for i in wanted if i not in set(ids)]
+        if unknown:
+            raise UsageError(f"--ids: {', '.join(unknown[:5])} not in split {args.split!r}")
+        ids = wanted
+    if args.frames_limit is not None:
+        ids = ids[: args.frames_limit]
+    if not ids:
+        raise UsageError(f"split {args.split!r} of {args.data} has no frames")
+    return ids
+
+
 def _parser() -> ArgumentParser:
     p = ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
     add_data_arguments(p)
@@ -451,18 +468,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if out.exists() and not out.is_dir():
             raise UsageError(f"{out}: --out exists and is not a folder")
         dataset = KittiDataset(args.data, args.split)
-        ids = list(dataset.ids)
-        split_frames = len(ids)
-        if args.ids:
-            wanted = list(dict.fromkeys(i.strip() for i in args.ids.split(",") if i.strip()))
-            unknown = [i for i in wanted if i not in set(ids)]
-            if unknown:
-                raise UsageError(f"--ids: {', '.join(unknown[:5])} not in split {args.split!r}")
-            ids = wanted
-        if args.frames_limit is not None:
-            ids = ids[: args.frames_limit]
-        if not ids:
-            raise UsageError(f"split {args.split!r} of {args.data} has no frames")
+        split_frames = len(dataset.ids)
+        ids = select_ids(args, dataset)
         pred_dir = args.predictions
         if pred_dir is None:
             pred_dir = out / "predictions"

@@ -90,21 +90,6 @@ def _parser() -> ArgumentParser:
 # ----------------------------------------------------------------------------------------------------------------------
 
 
-def _select_ids(args: Any, dataset: KittiDataset) -> list[str]:
-    ids = list(dataset.ids)
-    if args.ids:
-        wanted = list(dict.fromkeys(i.strip() for i in args.ids.split(",") if i.strip()))
-        unknown = [i for i in wanted if i not in set(ids)]
-        if unknown:
-            raise UsageError(f"--ids: {', '.join(unknown[:5])} not in split {args.split!r}")
-        ids = wanted
-    if args.frames_limit is not None:
-        ids = ids[: args.frames_limit]
-    if not ids:
-        raise UsageError(f"split {args.split!r} of {args.data} has no frames")
-    return ids
-
-
 def _run_model(
     args: Any, dataset: KittiDataset, ids: Sequence[str]
 ) -> tuple[dict[str, list[KittiObject]], dict[str, dict[str, np.ndarray]]]:
@@ -355,7 +340,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             if not rrd.parent.exists():
                 raise UsageError(f"{rrd.parent}: folder of --rerun-save does not exist")
         dataset = KittiDataset(args.data, args.split)
-        ids = _select_ids(args, dataset)
+        from workbench.evaluate import select_ids
+
+        ids = select_ids(args, dataset)
         config = ErrorConfig(
             iou=args.iou,
             background_iou=args.background_iou,

@@ -45,7 +45,9 @@ __all__ = [
     "CLASS_COLORS",
     "ENTITY_PATHS",
     "FrameLabels",
+    "bev_image",
     "boxes3d",
+    "colormap",
     "default_blueprint",
     "log_static",
     "log_trace",
@@ -95,7 +97,8 @@ class FrameLabels:
     """(M,) per GT: index of its matched detection, -1 for a miss; -2 for GT of classes the model does not detect."""
 
 
-def _colormap(values: np.ndarray, name: str = "turbo", lo: float | None = None, hi: float | None = None) -> np.ndarray:
+def colormap(values: np.ndarray, name: str = "turbo", lo: float | None = None, hi: float | None = None) -> np.ndarray:
+    """Values -> (N, 3) uint8 colours of a matplotlib colormap over [lo, hi] (default: the values' range)."""
     from matplotlib import colormaps
 
     v = np.asarray(values, dtype=np.float64)
@@ -130,7 +133,7 @@ def pca_rgb(features: torch.Tensor | np.ndarray) -> np.ndarray:
     return out
 
 
-def _bev_image(map_hw: np.ndarray) -> np.ndarray:
+def bev_image(map_hw: np.ndarray) -> np.ndarray:
     """(H=y, W=x, ...) map -> image with x forward pointing up and +y (left) to the left."""
     return np.ascontiguousarray(np.swapaxes(map_hw, 0, 1)[::-1, ::-1])
 
@@ -226,11 +229,11 @@ def log_trace(
     # -- points
     pts = trace.points.frame_points(0).detach().cpu().numpy()
     if color_points_by == "height":
-        colors = _colormap(pts[:, 2], "viridis", -2.5, 1.5)
+        colors = colormap(pts[:, 2], "viridis", -2.5, 1.5)
     else:
         inten = pts[:, 3] if pts.shape[1] > 3 else np.zeros(len(pts))
         hi = float(np.percentile(inten, 98)) if len(inten) else 1.0
-        colors = _colormap(inten, "plasma", 0.0, max(hi, 1e-3))  # stretched: most LiDAR returns are dark
+        colors = colormap(inten, "plasma", 0.0, max(hi, 1e-3))  # stretched: most LiDAR returns are dark
     log("world/points", rr.Points3D(pts[:, :3], colors=colors, radii=0.03), len(pts))
 
     # -- voxels
@@ -240,7 +243,7 @@ def log_trace(
     npv = vx.num_points[sel].cpu().numpy()
     log(
         "world/voxels",
-        rr.Points3D(centres, colors=_colormap(npv, "viridis", 1, 5), radii=vx.voxel_size[0] / 2),
+        rr.Points3D(centres, colors=colormap(npv, "viridis", 1, 5), radii=vx.voxel_size[0] / 2),
         len(centres),
     )
 
@@ -250,7 +253,7 @@ def log_trace(
         m = st.indices[:, 0] == 0
         xyz = trace.sparse.centers(name)[m].detach().cpu().numpy()
         feats = st.features[m].detach()
-        col = pca_rgb(feats) if color_sparse_by == "pca" else _colormap(feats.norm(dim=1).cpu().numpy())
+        col = pca_rgb(feats) if color_sparse_by == "pca" else colormap(feats.norm(dim=1).cpu().numpy())
         radius = trace.sparse.voxel_size[0] * trace.sparse.strides[name] / 2
         log(f"world/sparse/{short}", rr.Points3D(xyz, colors=col, radii=radius), len(xyz))
 
@@ -258,12 +261,12 @@ def log_trace(
     bev = trace.bev.features[0].detach().float().cpu()  # (C, H, W)
     c, h, w = bev.shape
     rgb = pca_rgb(bev.reshape(c, -1).T).reshape(h, w, 3)
-    log("bev/features", rr.Image(_bev_image(rgb)), 1)
+    log("bev/features", rr.Image(bev_image(rgb)), 1)
     score = trace.proposals.score_map[0].detach().cpu().numpy()
     score_max = float(score.max()) if score.size else 0.0
     score_min = float(score.min()) if score.size else 0.0
-    heat = _colormap(score, "magma", score_min, max(score_max, score_min + 1e-6)).reshape(h, w, 3)  # [min, max]
-    log("bev/rpn_scores", rr.Image(_bev_image(heat)), 1)
+    heat = colormap(score, "magma", score_min, max(score_max, score_min + 1e-6)).reshape(h, w, 3)  # [min, max]
+    log("bev/rpn_scores", rr.Image(bev_image(heat)), 1)
 
     # -- proposals
     pm = trace.proposals.mask[0]
@@ -286,11 +289,11 @@ def log_trace(
         if color_grid_by == "level":
             col = np.tile(np.array(LEVEL_COLORS[k % len(LEVEL_COLORS)], np.uint8), (len(p), 1))
         else:
-            col = _colormap(pooled, "turbo")
+            col = colormap(pooled, "turbo")
         col[empty] = (90, 90, 90)  # no source voxel within the radius
         log(f"world/grid/L{k}", rr.Points3D(p, colors=col, radii=0.04 + 0.02 * k, labels=None, class_ids=None), len(p))
         fused = trace.fused.levels[k][idx_t].reshape(p.shape[0], -1).detach().norm(dim=1).cpu().numpy()
-        log(f"world/fused/L{k}", rr.Points3D(p, colors=_colormap(fused, "plasma"), radii=0.04 + 0.02 * k), len(p))
+        log(f"world/fused/L{k}", rr.Points3D(p, colors=colormap(fused, "plasma"), radii=0.04 + 0.02 * k), len(p))
 
     # -- detections with DADCS numbers
     det = trace.detections.frame(0)

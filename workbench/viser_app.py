@@ -35,6 +35,7 @@ import sys
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -42,7 +43,7 @@ import torch
 
 from detector.boxes import boxes_to_viser, corners
 from detector.stages import Trace
-from workbench.rerun_log import CLASS_COLORS, STATUS_COLORS, FrameLabels, _bev_image, _colormap, pca_rgb
+from workbench.rerun_log import CLASS_COLORS, STATUS_COLORS, FrameLabels, bev_image, colormap, pca_rgb
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -85,6 +86,21 @@ def box_segments(boxes: torch.Tensor | np.ndarray) -> np.ndarray:
         return np.zeros((0, 2, 3), np.float32)
     c = corners(b).numpy()  # (N, 8, 3)
     return c[:, _EDGES].reshape(-1, 2, 3).astype(np.float32)
+
+
+#: Debian's Chromium and the launch flags for headless use on a machine with no display and no network
+#: (VISUALIZATION.md §6); Playwright drives it with ``executable_path``, it never downloads a browser.
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMIUM_ARGS = (
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+)
 
 
 def start_server(host: str = "127.0.0.1", port: int | None = None) -> viser.ViserServer:
@@ -238,7 +254,7 @@ class WorkbenchApp:
             scene.add_point_cloud(
                 "/points",
                 np.ascontiguousarray(pts[:, :3], np.float32),
-                _colormap(inten, "plasma", 0.0, max(hi, 1e-3)),
+                colormap(inten, "plasma", 0.0, max(hi, 1e-3)),
                 point_size=0.06,
                 precision="float32",
             ),
@@ -251,7 +267,7 @@ class WorkbenchApp:
             scene.add_point_cloud(
                 "/voxels",
                 vc,
-                _colormap(vx.num_points[sel].cpu().numpy(), "viridis", 1, 5),
+                colormap(vx.num_points[sel].cpu().numpy(), "viridis", 1, 5),
                 point_size=float(vx.voxel_size[0]),
                 precision="float32",
             ),
@@ -311,10 +327,10 @@ class WorkbenchApp:
     def _draw_images(self, tr: Trace) -> None:
         bev = tr.bev.features[0].detach().float().cpu()
         c, h, w = bev.shape
-        self.bev_image.image = _bev_image(pca_rgb(bev.reshape(c, -1).T).reshape(h, w, 3))
+        self.bev_image.image = bev_image(pca_rgb(bev.reshape(c, -1).T).reshape(h, w, 3))
         score = tr.proposals.score_map[0].detach().cpu().numpy()
         lo, hi = (float(score.min()), float(score.max())) if score.size else (0.0, 1.0)
-        self.rpn_image.image = _bev_image(_colormap(score, "magma", lo, max(hi, lo + 1e-6)).reshape(h, w, 3))
+        self.rpn_image.image = bev_image(colormap(score, "magma", lo, max(hi, lo + 1e-6)).reshape(h, w, 3))
 
     # ------------------------------------------------------------------------------------------------------ filter
 
@@ -388,7 +404,7 @@ class WorkbenchApp:
             scene = self.server.scene
             for k, lv in enumerate(tr.grid.levels):
                 p = lv.points[row].detach().cpu().numpy().astype(np.float32)
-                col = _colormap(lv.features[row].detach().norm(dim=1).cpu().numpy(), "turbo")
+                col = colormap(lv.features[row].detach().norm(dim=1).cpu().numpy(), "turbo")
                 col[lv.empty[row].cpu().numpy()] = (90, 90, 90)
                 size = 0.08 + 0.04 * k
                 self._add("roi", scene.add_point_cloud(f"/roi/grid/L{k}", p, col, point_size=size, precision="float32"))
@@ -396,7 +412,7 @@ class WorkbenchApp:
                 fh = scene.add_point_cloud(
                     f"/roi/fused/L{k}",
                     p + np.float32([0, 0, 0.02]),
-                    _colormap(fused, "plasma"),
+                    colormap(fused, "plasma"),
                     point_size=size,
                     precision="float32",
                 )
