@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Idempotent set-up used by both quick-start commands: system packages, a virtualenv in .venv, torch 2.13 (CPU wheel)
 # before everything else, then this project (editable). A second run only checks and skips.
-#   usage: scripts/setup.sh [dev]      (dev: also the test/lint tools)
+#   usage: scripts/setup.sh [dev|notebooks]      (dev: also the test/lint tools; notebooks: JupyterLab)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 extra="${1:-}"

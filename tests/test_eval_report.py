@@ -14,6 +14,7 @@ from workbench.analysis import paper
 from workbench.analysis.breakdown import (
     CSV_COLUMNS,
     METRIC_NAMES,
+    compare_runs,
     metrics_table,
     recall_by_points,
     table_i,
@@ -24,7 +25,13 @@ from workbench.analysis.breakdown import (
 )
 from workbench.analysis.kitti_ap import evaluate_kitti
 from workbench.analysis.matching import EvalInputs, ObjectTable
-from workbench.analysis.plots import plot_ap_vs_range, plot_pr_curves, plot_recall_vs_points, save_figure
+from workbench.analysis.plots import (
+    plot_ap_vs_range,
+    plot_pr_curves,
+    plot_range_comparison,
+    plot_recall_vs_points,
+    save_figure,
+)
 from workbench.analysis.waymo_ap import evaluate_waymo
 
 TEX = Path(__file__).resolve().parents[2] / "shared" / "paper" / "pop-rcnn.tex"
@@ -114,6 +121,34 @@ def test_figures_render_headless(results, tmp_path: Path) -> None:
     ):
         save_figure(fig, tmp_path / name)
         assert (tmp_path / name).read_bytes()[:4] == b"\x89PNG"
+
+
+def test_compare_runs_side_by_side_with_signed_difference(results, tmp_path: Path) -> None:
+    kitti, waymo = results
+    a = metrics_table(kitti, waymo)
+    b = a.copy()
+    waymo_rows = b["metric"].isin(("waymo_ap", "waymo_aph"))
+    b.loc[waymo_rows, "value"] = b.loc[waymo_rows, "value"] - 12.5  # run b is 12.5 points worse everywhere
+    cmp = compare_runs({"POP": a, "Voxel": b})
+    # 3 classes x 2 levels x 4 ranges, every cell present once
+    assert len(cmp) == 3 * 2 * 4 and not cmp.duplicated(["category", "level", "range"]).any()
+    assert {"AP POP", "AP Voxel", "AP POP − Voxel", "APH POP − Voxel", "num_gt", "low_gt"} <= set(cmp.columns)
+    has_gt = cmp["num_gt"] > 0
+    assert np.allclose(cmp.loc[has_gt, "AP POP − Voxel"], 12.5)
+    assert np.allclose(cmp.loc[has_gt, "APH POP − Voxel"], 12.5)
+    assert cmp.loc[~has_gt, "AP POP"].isna().all()  # Cyclist: no ground truth, no number
+    back = compare_runs({"Voxel": b, "POP": a})  # the sign follows the order given
+    assert np.allclose(back.loc[has_gt, "AP Voxel − POP"], -12.5)
+    car = cmp[(cmp["category"] == "Car") & (cmp["level"] == "LEVEL_1") & (cmp["range"] == "all")].iloc[0]
+    assert car["num_gt"] == 45 and not car["low_gt"] and car["AP POP"] == 100.0
+    with pytest.raises(ValueError, match="exactly two"):
+        compare_runs({"POP": a})
+    fewer = b[~((b["category"] == "Car") & (b["metric"] == "waymo_ap"))].copy()
+    fewer = pd.concat([fewer, a[(a["category"] == "Car") & (a["metric"] == "waymo_ap")].assign(num_gt=3)])
+    with pytest.raises(ValueError, match="different ground truth"):
+        compare_runs({"POP": a, "Voxel": fewer})
+    save_figure(plot_range_comparison({"POP": a, "Voxel": b}), tmp_path / "cmp.png")
+    assert (tmp_path / "cmp.png").read_bytes()[:4] == b"\x89PNG"
 
 
 # ------------------------------------------------------------------------------------------------ published numbers

@@ -12,10 +12,10 @@ import pandas as pd
 import pytest
 import torch
 
+import workbench.inspect
 from detector.checkpoint import save_checkpoint
 from detector.model import PopRcnn
 from workbench.evaluate import main as evaluate_main
-from workbench.inspect import DEMO_CHECKPOINT
 
 sys.path.insert(0, str(Path(__file__).parent))
 from conftest import tiny_config
@@ -60,14 +60,28 @@ def test_evaluate_runs_the_detector_and_writes_predictions(setup: tuple[Path, Pa
     assert table[(table.metric == "kitti_3d_r40") & (table.category == "Car")].num_gt.max() == 12
 
 
-@pytest.mark.skipif(DEMO_CHECKPOINT.is_file(), reason="a demo model exists: evaluate then defaults to it")
 def test_evaluate_without_any_source_says_what_to_give(
-    setup: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    setup: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     root, _ = setup
+    monkeypatch.setattr(workbench.inspect, "DEMO_CHECKPOINT", tmp_path / "no_demo_model.safetensors")
     assert evaluate_main(["--data", str(root), "--out", str(tmp_path / "o")]) == 2
     assert "give --predictions, --checkpoint or --preset" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+def test_evaluate_defaults_to_the_demo_model(
+    setup: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    root, ckpt = setup
+    monkeypatch.setattr(workbench.inspect, "DEMO_CHECKPOINT", ckpt)
+    explicit, default = tmp_path / "explicit", tmp_path / "default"
+    args = ["--data", str(root), "--quiet", "--no-figures", "--frames-limit", "2"]
+    assert evaluate_main([*args, "--checkpoint", str(ckpt), "--out", str(explicit)]) == 0
+    assert evaluate_main([*args, "--out", str(default)]) == 0
+    assert "UNTRAINED" not in capsys.readouterr().err
+    a, b = (pd.read_csv(d / "metrics.csv") for d in (explicit, default))
+    pd.testing.assert_frame_equal(a, b)
 
 
 def test_sharded_evaluation_with_torchrun(setup: tuple[Path, Path], tmp_path: Path) -> None:

@@ -288,7 +288,8 @@ def test_cli_writes_tables_gallery_and_recording(tmp_path: Path, capsys: pytest.
     from workbench.rrd import entity_instance_counts
 
     pred_dir = make_split(tmp_path)
-    out, rrd = tmp_path / "out", tmp_path / "fp.rrd"
+    out = tmp_path / "out"
+    rrd = out / "fp.rrd"  # inside --out, which does not exist yet: created for it
     rc = main(["--data", str(tmp_path / "data"), "--predictions", str(pred_dir), "--out", str(out),
                "--rerun-save", str(rrd), "--quiet"])  # fmt: skip
     assert rc == 0, capsys.readouterr().err

@@ -337,7 +337,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if rrd is not None:
             if rrd.is_dir():
                 raise UsageError(f"{rrd}: is a directory; give a file name ending in .rrd")
-            if not rrd.parent.exists():
+            if not rrd.parent.exists() and rrd.parent.resolve() != out.resolve():  # --out is created below
                 raise UsageError(f"{rrd.parent}: folder of --rerun-save does not exist")
         dataset = KittiDataset(args.data, args.split)
         from workbench.evaluate import select_ids

@@ -37,11 +37,22 @@ from detector.cli import ArgumentParser, UsageError, parse, run_guarded
 from detector.data.io import read_calib, read_label, read_points
 from detector.data.kitti import KittiDataset, find_frame_files, labels_to_lidar
 
-__all__ = ["DEMO_CHECKPOINT", "FrameInput", "main", "resolve_frames", "resolve_model"]
+__all__ = [
+    "DEMO_CHECKPOINT",
+    "DEMO_MODELS",
+    "FrameInput",
+    "frame_labels",
+    "load_demo_model",
+    "main",
+    "resolve_frames",
+    "resolve_model",
+]
 
 REPO = Path(__file__).resolve().parents[1]
-DEMO_CHECKPOINT = REPO / "assets" / "models" / "pop_rcnn_v_lite.safetensors"
 DEFAULT_PRESET = "pop_rcnn_v_lite"
+DEMO_MODELS = {name: REPO / "assets" / "models" / f"{name}.safetensors" for name in (DEFAULT_PRESET, "voxel_rcnn_lite")}
+"""The demo models trained by this project (``assets/models/README.md`` is their model card)."""
+DEMO_CHECKPOINT = DEMO_MODELS[DEFAULT_PRESET]
 MATCH_IOU = {"Car": 0.7, "Pedestrian": 0.5, "Cyclist": 0.5}
 POINT_SUFFIXES = (".bin", ".npy", ".pcd", ".ply")
 
@@ -64,9 +75,14 @@ def free_port(host: str = "127.0.0.1") -> int:
 
 
 def resolve_frames(
-    target: str, *, labels: str | None, calib: str | None, split: str, ids: Sequence[str] | None
+    target: str | os.PathLike[str],
+    *,
+    labels: str | None = None,
+    calib: str | None = None,
+    split: str = "val",
+    ids: Sequence[str] | None = None,
 ) -> list[FrameInput]:
-    """The frames a FRAME argument stands for (see the module docstring)."""
+    """The frames a FRAME argument stands for: a point file, a folder of them, or a KITTI root (module docstring)."""
     p = Path(target)
     if not p.exists():
         raise UsageError(f"{p}: no such file or directory")
@@ -134,6 +150,30 @@ def resolve_model(checkpoint: str | None, preset_name: str | None, device: str):
         f"no demo model at {DEMO_CHECKPOINT.relative_to(REPO)} yet: using preset {DEFAULT_PRESET!r} with UNTRAINED "
         "weights (the stages are real, the detections are not)"
     )
+
+
+def load_demo_model(name: str = DEFAULT_PRESET, *, device: str = "cpu"):
+    """The shipped demo model ``name`` (a key of :data:`DEMO_MODELS`), in eval mode.
+
+    Until ``assets/models/<name>.safetensors`` exists, the preset of that name with untrained weights and a
+    ``UserWarning`` saying so (every stage still runs; the detections mean nothing).
+    """
+    import warnings
+
+    from detector.checkpoint import load_checkpoint
+    from detector.model import load_model
+
+    if name not in DEMO_MODELS:
+        raise ValueError(f"no demo model {name!r}; choose one of {', '.join(DEMO_MODELS)}")
+    path = DEMO_MODELS[name]
+    if path.is_file():
+        model = load_checkpoint(path, device=device)
+    else:
+        warnings.warn(
+            f"no demo model at {path.relative_to(REPO)} yet: preset {name!r} with UNTRAINED weights", stacklevel=2
+        )
+        model = load_model(name, device=device)
+    return model.eval()
 
 
 def frame_labels(frame: FrameInput, dets, class_names: Sequence[str]):

@@ -18,6 +18,7 @@ from __future__ import annotations
 import itertools
 import math
 import os
+from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -35,6 +36,7 @@ __all__ = [
     "METRIC_NAMES",
     "MIN_RELIABLE_GT",
     "POINT_BINS",
+    "compare_runs",
     "kitti_summary_table",
     "metrics_table",
     "recall_by_points",
@@ -292,6 +294,44 @@ def waymo_summary_table(ours: pd.DataFrame) -> pd.DataFrame:
                 row.append(f"{cell}{n}")
             rows.append(row)
     return pd.DataFrame(rows, columns=["category", "level", *[f"{r}" for r in _RANGES]])
+
+
+def compare_runs(tables: Mapping[str, pd.DataFrame], *, ranges: Sequence[str] = _RANGES) -> pd.DataFrame:
+    """Waymo-style AP and APH of two runs side by side, with the difference first − second, per cell.
+
+    Args:
+        tables: ``{name: metrics_table}`` of exactly two runs evaluated on the same frames (e.g. POP-RCNN-V and the
+            Voxel-RCNN baseline); the difference is the first minus the second, whatever its sign.
+        ranges: range buckets to list (default ``all``, ``0-30``, ``30-50``, ``50+``).
+
+    Returns:
+        One row per (category, level, range) with columns ``AP <a>``, ``AP <b>``, ``AP <a> − <b>``, the same for APH,
+        ``num_gt`` and ``low_gt``; a cell without ground truth is NaN.
+    """
+    import pandas as pd
+
+    if len(tables) != 2:
+        raise ValueError(f"compare_runs takes exactly two runs, got {len(tables)}")
+    (a, ta), (b, tb) = tables.items()
+    rows = []
+    for c in _CATS:
+        for lv in ("LEVEL_1", "LEVEL_2"):
+            for r in ranges:
+                row: dict[str, object] = {"category": c, "level": lv, "range": r}
+                n_gt = None
+                for kind, metric in (("AP", "waymo_ap"), ("APH", "waymo_aph")):
+                    va, vb = (_lookup(t, metric=metric, category=c, difficulty=lv, range=r) for t in (ta, tb))
+                    if va is not None and vb is not None and int(va["num_gt"]) != int(vb["num_gt"]):
+                        raise ValueError(f"{c} {lv} {r}: the two runs were evaluated on different ground truth")
+                    ref = va if va is not None else vb
+                    n_gt = int(ref["num_gt"]) if ref is not None else 0
+                    xa = float(va["value"]) if va is not None and n_gt else float("nan")
+                    xb = float(vb["value"]) if vb is not None and n_gt else float("nan")
+                    row.update({f"{kind} {a}": xa, f"{kind} {b}": xb, f"{kind} {a} − {b}": xa - xb})
+                row["num_gt"] = n_gt
+                row["low_gt"] = bool(n_gt is not None and n_gt < MIN_RELIABLE_GT)
+                rows.append(row)
+    return pd.DataFrame(rows)
 
 
 def to_markdown(df: pd.DataFrame) -> str:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import io
 import os
+from collections.abc import Mapping
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -23,7 +24,7 @@ if TYPE_CHECKING:
     from workbench.analysis.kitti_ap import KittiResult
     from workbench.analysis.waymo_ap import WaymoResult
 
-__all__ = ["plot_ap_vs_range", "plot_pr_curves", "plot_recall_vs_points", "save_figure"]
+__all__ = ["plot_ap_vs_range", "plot_pr_curves", "plot_range_comparison", "plot_recall_vs_points", "save_figure"]
 
 _CATS = ("Car", "Pedestrian", "Cyclist")
 _TITLES = {"Car": "Car (Waymo Vehicle)", "Pedestrian": "Pedestrian", "Cyclist": "Cyclist"}
@@ -88,6 +89,42 @@ def plot_ap_vs_range(
     fig.suptitle(
         "Waymo-style AP vs range (hollow: < 41 ground truths; published numbers are a different dataset)", fontsize=9
     )
+    return fig
+
+
+def plot_range_comparison(tables: Mapping[str, pd.DataFrame], metric: str = "waymo_ap") -> Figure:
+    """Waymo-style AP (or APH) per range bucket of several runs, one panel per class; LEVEL_1 solid, LEVEL_2 dashed.
+
+    ``tables`` maps a run name to its :func:`workbench.analysis.breakdown.metrics_table`. Cells resting on fewer than
+    41 ground truths are drawn hollow; cells without ground truth are left out.
+    """
+    from matplotlib import colormaps
+
+    fig, axes = _figure(3, height=4.0)
+    x = np.arange(len(_RANGES))
+    colours = colormaps["tab10"].colors
+    kind = "AP" if metric == "waymo_ap" else "APH"
+    for ax, cat in zip(axes[0], _CATS, strict=True):
+        for k, (name, table) in enumerate(tables.items()):
+            for level, style in (("LEVEL_1", "-"), ("LEVEL_2", "--")):
+                sel = table[
+                    (table["metric"] == metric) & (table["category"] == cat) & (table["difficulty"] == level)
+                ].set_index("range")
+                has = [r in sel.index and int(sel.loc[r, "num_gt"]) > 0 for r in _RANGES]
+                vals = [float(sel.loc[r, "value"]) if h else np.nan for r, h in zip(_RANGES, has, strict=True)]
+                low = [bool(sel.loc[r, "low_gt"]) if h else True for r, h in zip(_RANGES, has, strict=True)]
+                c = colours[k % len(colours)]
+                ax.plot(x, vals, style, color=c, label=f"{name} {level}")
+                for xi, v, lo in zip(x, vals, low, strict=True):
+                    ax.plot([xi], [v], "o", color=c, mfc="white" if lo else c)
+        ax.set_xticks(x, ["0-30 m", "30-50 m", "50+ m"])
+        ax.set_ylim(0, 100)
+        ax.set_title(_TITLES[cat])
+        ax.set_ylabel(f"{kind} (%)")
+        ax.grid(alpha=0.3)
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncol=4, fontsize=7)
+    fig.suptitle(f"Waymo-style {kind} vs range (hollow: < 41 ground truths)", fontsize=9)
     return fig
 
 
