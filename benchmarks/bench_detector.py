@@ -7,8 +7,11 @@ subprocess, ``ru_maxrss``), then the POP/Voxel latency ratio next to the FLOP ra
 matmul GFLOP/s measured in the same run (goal >= 60 %), and the pure-torch sparse convolution against spconv's CPU
 build at one thread where spconv imports (goal <= 1.5x its time).
 
-Run: ``python benchmarks/bench_detector.py [--frame FILE] [--presets a,b,...] [--repeat 3] [--threads 2]``.
-The frame defaults to the shipped simulated frame in ``assets/``.
+Run: ``python benchmarks/bench_detector.py [--frame FILE] [--presets a,b,...] [--repeat 3] [--threads 2] [--json F]``.
+The frame defaults to the shipped simulated frame in ``assets/``; an entry of ``--presets`` may also be a checkpoint
+(``assets/models/pop_rcnn_v_lite.safetensors``, or ``NAME=PATH`` to name its column; trained weights keep fewer boxes
+after NMS than untrained ones, so the demo models' inference time is measured on them). ``--json`` also writes every
+number measured, for the model card.
 """
 
 from __future__ import annotations
@@ -96,6 +99,7 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--no-spconv", action="store_true", help="skip the sparse-conv vs spconv comparison")
+    parser.add_argument("--json", type=Path, help="also write the measurements to this JSON file")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -106,12 +110,19 @@ def main() -> None:
         raise SystemExit(f"bench_detector: frame {args.frame} not found (pass --frame)")
     print(f"frame {args.frame}, torch {torch.__version__}, {args.threads} threads")
     results = {}
-    for name in args.presets.split(","):
+    for entry in args.presets.split(","):
+        name, _, path = entry.rpartition("=")
+        if path.endswith(".safetensors"):  # a checkpoint, named NAME=PATH or by its file stem
+            if not Path(path).is_file():
+                raise SystemExit(f"bench_detector: checkpoint {path} not found")
+            entry, name = str(Path(path).resolve()), name or Path(path).stem
+        else:
+            name = entry
         cmd = [
             sys.executable,
             __file__,
             "--worker",
-            name,
+            entry,
             "--frame",
             str(args.frame),
             "--repeat",
@@ -153,6 +164,12 @@ def main() -> None:
                "--no-queries"]
         out = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO)
         print(out.stdout.strip() or out.stderr.strip().splitlines()[-1])
+    if args.json:
+        from detector.data.io import atomic_write
+
+        with atomic_write(args.json) as f:
+            json.dump({"threads": args.threads, "frame": str(args.frame), "results": results}, f, indent=1)
+        print(f"\nwrote {args.json}")
 
 
 if __name__ == "__main__":

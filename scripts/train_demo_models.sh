@@ -14,7 +14,7 @@ work="${1:-../runs}"
 py=.venv/bin/python
 presets=(pop_rcnn_v_lite voxel_rcnn_lite)
 device="${DEVICE:-cpu}"
-train_args=(--data "$work/sim_train" --epochs 4 --batch-size 2 --lr 0.003 --seed 0 --checkpoint-every 100 --device "$device")
+train_args=(--data "$work/sim_train" --epochs 4 --batch-size 2 --lr 0.003 --seed 0 --checkpoint-every 100 --keep-every 500 --device "$device")
 
 mkdir -p "$work"
 # 1. data: 3000 training frames (seed 2026) and a separate 200-frame validation set (seed 7), HDL-64E-like sensor.

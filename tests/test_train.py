@@ -18,6 +18,7 @@ import torch
 
 from detector.boxes import count_points_in_boxes, iou_3d
 from detector.checkpoint import load_checkpoint
+from detector.cli import UsageError
 from detector.config import PRESETS, AnchorConfig, NmsConfig, RoiHeadConfig, RpnConfig, preset
 from detector.model import PopRcnn
 from detector.stages import GroundTruth, PointBatch
@@ -318,6 +319,24 @@ def test_resume_reproduces_the_uninterrupted_run(tiny_data: Path, tmp_path: Path
     assert all(
         torch.equal(p, q) for p, q in zip(final.state_dict().values(), straight.state_dict().values(), strict=True)
     )
+
+
+def test_resume_refuses_a_different_schedule_and_keeps_snapshots(tiny_data: Path, tmp_path: Path) -> None:
+    cfg = tiny_config()
+    tc = _tc(4, keep_every=2)
+    train(cfg, tiny_data, tmp_path / "r", tc, progress=False, stop_after=3)
+    assert sorted(p.name for p in (tmp_path / "r").glob("iter_*.safetensors")) == ["iter_000002.safetensors"]
+    with pytest.raises(UsageError, match=r"lr=0\.02, but the run was started with lr=0\.01"):
+        train(cfg, tiny_data, tmp_path / "r", replace(tc, lr=0.02), resume=True, progress=False)
+    with pytest.raises(UsageError, match="iters=8"):
+        train(cfg, tiny_data, tmp_path / "r", replace(tc, iters=8), resume=True, progress=False)
+    # how often to save is free to change
+    train(cfg, tiny_data, tmp_path / "r", replace(tc, checkpoint_every=2, keep_every=1), resume=True, progress=False)
+    snaps = sorted(p.name for p in (tmp_path / "r").glob("iter_*.safetensors"))
+    assert snaps == ["iter_000002.safetensors", "iter_000004.safetensors"]
+    last = load_checkpoint(tmp_path / "r" / "iter_000004.safetensors")
+    final = load_checkpoint(tmp_path / "r" / "model.safetensors")
+    assert all(torch.equal(p, q) for p, q in zip(last.state_dict().values(), final.state_dict().values(), strict=True))
 
 
 def test_train_cli_bad_arguments(tiny_data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

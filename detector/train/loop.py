@@ -11,9 +11,10 @@ are averaged over ranks for the log, and only rank 0 writes logs and checkpoints
 
 A run folder holds ``config.json`` (detector), ``train_config.json``, ``train_log.csv`` (every loss term, lr, seconds
 per iteration), ``last.safetensors`` + ``state.pt`` (resume point: optimizer, schedule, RNG states, iteration) and, at
-the end, ``model.safetensors``. ``--resume`` continues from ``state.pt`` and reproduces the uninterrupted run exactly
-for a fixed seed: a sample's augmentation is seeded by (seed, epoch, index), the epoch order by (seed, epoch), and the
-RNGs of dropout and RoI sampling are restored.
+the end, ``model.safetensors`` (and ``iter_<N>.safetensors`` every ``--keep-every`` iterations). ``--resume``
+continues from ``state.pt`` — refusing options that differ from ``train_config.json``, other than how often to save
+or validate — and reproduces the uninterrupted run exactly for a fixed seed: a sample's augmentation is seeded by
+(seed, epoch, index), the epoch order by (seed, epoch), and the RNGs of dropout and RoI sampling are restored.
 """
 
 from __future__ import annotations
@@ -72,6 +73,8 @@ class TrainConfig:
     """DataLoader workers per process."""
     checkpoint_every: int = 100
     """Iterations between resume points (and at the end of every epoch)."""
+    keep_every: int = 0
+    """Iterations between kept weight snapshots ``iter_<N>.safetensors`` (0 = none; the resume point is overwritten)."""
     val_every: int = 0
     """Epochs between validations on the ``val`` split (0 = never)."""
     val_frames: int = 50
@@ -198,6 +201,7 @@ def train(
     if resume:
         if not state_path.is_file():
             raise UsageError(f"{out}: nothing to resume (no state.pt)")
+        _check_resume_config(out, tc)
         state = torch.load(state_path, map_location="cpu", weights_only=True)
         loaded = load_checkpoint(out / "last.safetensors", config=cfg)
         model.load_state_dict(loaded.state_dict())
@@ -261,6 +265,8 @@ def train(
                 end_of_epoch = it % per_epoch == 0
                 if it % tc.checkpoint_every == 0 or end_of_epoch or it == total:
                     _save_state(model, opt, sched, gen, it, out, dist)
+                if tc.keep_every and it % tc.keep_every == 0 and dist.main:
+                    save_checkpoint(model, out / f"iter_{it:06d}.safetensors")
                 if end_of_epoch and tc.val_every and (it // per_epoch) % tc.val_every == 0 and dist.main:
                     _validate(model, data, tc, out, it, dist)
                 if stop_after is not None and done_here >= stop_after:
@@ -274,6 +280,25 @@ def train(
             log_file.close()
         if dist.world > 1 and torch.distributed.is_initialized():
             torch.distributed.barrier()
+
+
+#: TrainConfig fields a resumed run may change: they do not touch the optimisation, the data or the schedule.
+_FREE_ON_RESUME = frozenset({"checkpoint_every", "keep_every", "val_every", "val_frames", "num_workers"})
+
+
+def _check_resume_config(out: Path, tc: TrainConfig) -> None:
+    """A resumed run must continue the same schedule: refuse settings that differ from ``train_config.json``."""
+    path = out / "train_config.json"
+    if not path.is_file():
+        raise UsageError(f"{out}: nothing to resume (no train_config.json)")
+    stored = json.loads(path.read_text())
+    now = json.loads(json.dumps(asdict(tc)))
+    for key in sorted(set(stored) & set(now) - _FREE_ON_RESUME):
+        if stored[key] != now[key]:
+            raise UsageError(
+                f"{out}: --resume with {key}={json.dumps(now[key])}, but the run was started with "
+                f"{key}={json.dumps(stored[key])} (pass the same options, or start a new run folder)"
+            )
 
 
 def _save_state(model: PopRcnn, opt, sched, gen: torch.Generator, it: int, out: Path, dist: Dist) -> None:
@@ -362,7 +387,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--weight-decay", type=float, default=0.01)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=0, help="DataLoader workers per process")
-    p.add_argument("--checkpoint-every", type=int, default=100)
+    p.add_argument("--checkpoint-every", type=int, default=100, help="iterations between resume points (100)")
+    p.add_argument("--keep-every", type=int, default=0, help="iterations between kept iter_N.safetensors (0 = none)")
     p.add_argument("--val-every", type=int, default=0, help="epochs between validations on the val split (0 = off)")
     p.add_argument("--no-augment", action="store_true", help="no augmentation at all")
     p.add_argument("--no-gt-sampling", action="store_true", help="augment without GT database sampling")
@@ -375,8 +401,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             cfg = preset(args.preset)
         except ConfigError as e:
             raise UsageError(str(e)) from None
-        for name in ("batch_size", "workers", "checkpoint_every"):
-            if getattr(args, name) < (0 if name == "workers" else 1):
+        for name in ("batch_size", "workers", "checkpoint_every", "keep_every"):
+            if getattr(args, name) < (0 if name in ("workers", "keep_every") else 1):
                 raise UsageError(f"--{name.replace('_', '-')} must be positive")
         if (args.epochs is not None and args.epochs < 1) or (args.iters is not None and args.iters < 1):
             raise UsageError("--epochs/--iters must be at least 1")
@@ -392,6 +418,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             seed=args.seed,
             num_workers=args.workers,
             checkpoint_every=args.checkpoint_every,
+            keep_every=args.keep_every,
             val_every=args.val_every,
             augment=aug,
         )

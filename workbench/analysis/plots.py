@@ -95,10 +95,13 @@ def plot_ap_vs_range(
 def plot_range_comparison(tables: Mapping[str, pd.DataFrame], metric: str = "waymo_ap") -> Figure:
     """Waymo-style AP (or APH) per range bucket of several runs, one panel per class; LEVEL_1 solid, LEVEL_2 dashed.
 
-    ``tables`` maps a run name to its :func:`workbench.analysis.breakdown.metrics_table`. Cells resting on fewer than
+    ``tables`` maps a run name to its :func:`workbench.analysis.breakdown.metrics_table` (or a ``metrics.csv`` read
+    back). Cells resting on fewer than
     41 ground truths are drawn hollow; cells without ground truth are left out.
     """
     from matplotlib import colormaps
+
+    from workbench.analysis.breakdown import MIN_RELIABLE_GT
 
     fig, axes = _figure(3, height=4.0)
     x = np.arange(len(_RANGES))
@@ -112,7 +115,7 @@ def plot_range_comparison(tables: Mapping[str, pd.DataFrame], metric: str = "way
                 ].set_index("range")
                 has = [r in sel.index and int(sel.loc[r, "num_gt"]) > 0 for r in _RANGES]
                 vals = [float(sel.loc[r, "value"]) if h else np.nan for r, h in zip(_RANGES, has, strict=True)]
-                low = [bool(sel.loc[r, "low_gt"]) if h else True for r, h in zip(_RANGES, has, strict=True)]
+                low = [not h or int(sel.loc[r, "num_gt"]) < MIN_RELIABLE_GT for r, h in zip(_RANGES, has, strict=True)]
                 c = colours[k % len(colours)]
                 ax.plot(x, vals, style, color=c, label=f"{name} {level}")
                 for xi, v, lo in zip(x, vals, low, strict=True):

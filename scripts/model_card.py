@@ -1,0 +1,320 @@
+"""Export the demo models and write their model card: ``assets/models/{<preset>.safetensors,.json,README.md,*.png}``.
+
+``python scripts/model_card.py --work ../runs [--iteration N] [--frames-limit K]``
+
+Reads the run folders of ``scripts/train_demo_models.sh`` (``WORK/run_<preset>/``): the final ``model.safetensors`` of
+each run, or with ``--iteration N`` the snapshot ``iter_<N>.safetensors`` of both (an interim model, labelled so in
+the card). Then, for both presets side by side, it
+
+1. evaluates each checkpoint on ``WORK/sim_val`` with ``python -m workbench.evaluate`` (kept in
+   ``WORK/eval_<preset>_<iteration>/``; skipped when its ``metrics.csv`` exists);
+2. measures CPU inference time per frame with ``benchmarks/bench_detector.py`` on the shipped demo frame;
+3. plots the training curves from ``train_log.csv`` (``training_curves.png``) and the Waymo-style AP by range
+   (``range_breakdown.png``);
+4. copies the checkpoints into ``assets/models/`` and writes ``README.md``: data, commands, training time, the KITTI
+   3D AP R40 table, the Waymo-style range breakdown with POP − Voxel per cell, timings, and where the acceptance
+   targets of issue 11 stand.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import shutil
+import subprocess
+import sys
+from collections import Counter
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+REPO = Path(__file__).resolve().parents[1]
+OUT = REPO / "assets" / "models"
+PRESETS = {"pop_rcnn_v_lite": "POP-RCNN-V lite", "voxel_rcnn_lite": "Voxel-RCNN lite"}
+TARGETS = {"Car": 75.0, "Pedestrian": 50.0, "Cyclist": 50.0}  # issue 11: POP-RCNN-V lite, 3D AP R40 Moderate
+STRICT_IOU = {"Car": 0.7, "Pedestrian": 0.5, "Cyclist": 0.5}
+LIMIT_MB = 25.0
+STAGES = ("backbone3d", "bev", "rpn", "pop_pool", "pop_fuse", "roi_head")
+
+
+def fmt(v: float, n_gt: int | None = None) -> str:
+    if v is None or (isinstance(v, float) and np.isnan(v)):
+        return "n/a"
+    return f"{v:.2f}" + ("†" if n_gt is not None and 0 < n_gt < 41 else "")
+
+
+def class_counts(root: Path, split: str) -> Counter:
+    """Labelled objects per class in a split."""
+    ids = (root / "ImageSets" / f"{split}.txt").read_text().split()
+    counts: Counter = Counter()
+    for i in ids:
+        for line in (root / "training" / "label_2" / f"{i}.txt").read_text().splitlines():
+            if line.strip():
+                counts[line.split()[0]] += 1
+    return counts
+
+
+def kitti_table(metrics: dict[str, pd.DataFrame]) -> str:
+    rows = ["| model | " + " | ".join(f"{c} {d}" for c in TARGETS for d in ("Easy", "Mod.", "Hard")) + " |"]
+    rows.append("|---|" + "---:|" * 9)
+    for title, m in metrics.items():
+        cells = []
+        for c in TARGETS:
+            for d in ("Easy", "Moderate", "Hard"):
+                sel = m[
+                    (m.metric == "kitti_3d_r40") & (m.category == c) & (m.difficulty == d) & (m.iou == STRICT_IOU[c])
+                ]
+                cells.append(fmt(float(sel.value.iloc[0]), int(sel.num_gt.iloc[0])) if len(sel) else "n/a")
+        rows.append(f"| {title} | " + " | ".join(cells) + " |")
+    return "\n".join(rows)
+
+
+def range_table(cmp: pd.DataFrame, a: str, b: str) -> str:
+    head = (
+        f"| class | level | range | GT | AP {a} | AP {b} | **AP {a} − {b}** | APH {a} | APH {b} | **APH {a} − {b}** |"
+    )
+    rows = [head, "|---|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for d in cmp.to_dict("records"):
+        vals = [d[k] for k in (f"AP {a}", f"AP {b}", f"AP {a} − {b}", f"APH {a}", f"APH {b}", f"APH {a} − {b}")]
+        n = int(d["num_gt"])
+        cells = [fmt(v, n) if i % 3 != 2 else (f"{v:+.2f}" if not np.isnan(v) else "n/a") for i, v in enumerate(vals)]
+        rows.append(f"| {d['category']} | {d['level']} | {d['range']} | {n} | " + " | ".join(cells) + " |")
+    return "\n".join(rows)
+
+
+def plot_curves(logs: dict[str, pd.DataFrame], total: int, path: Path) -> None:
+    from matplotlib.figure import Figure
+
+    from workbench.analysis.plots import save_figure
+
+    fig = Figure(figsize=(13, 3.6), layout="constrained")
+    axes = fig.subplots(1, 4)
+    for k, (title, log) in enumerate(logs.items()):
+        colour = f"C{k}"
+        w = max(1, min(50, len(log) // 20))
+        for ax, col, name in (
+            (axes[0], "total", "total loss"),
+            (axes[1], ["rpn_cls", "rpn_loc", "rpn_dir"], "RPN loss"),
+            (axes[2], ["rcnn_cls", "rcnn_reg", "rcnn_corner"], "RoI-head loss"),
+        ):
+            y = log[col].sum(axis=1) if isinstance(col, list) else log[col]
+            ax.plot(log["iteration"], y, color=colour, alpha=0.15, lw=0.6)
+            ax.plot(log["iteration"], y.rolling(w, min_periods=1).mean(), color=colour, label=title)
+            ax.set_title(f"{name} (moving mean of {w})")
+        axes[3].plot(log["iteration"], log["lr"], color=colour, label=title)
+    axes[3].set_title(f"learning rate (one cycle over {total} iterations)")
+    for ax in axes:
+        ax.set_xlabel("iteration")
+        ax.grid(alpha=0.3)
+        ax.set_xlim(0, total)
+    axes[0].legend()
+    save_figure(fig, path)
+
+
+def evaluate(ckpt: Path, data: Path, out: Path, frames_limit: int | None) -> pd.DataFrame:
+    if not (out / "metrics.csv").is_file():
+        cmd = [sys.executable, "-m", "workbench.evaluate", "--data", str(data), "--split", "val", "--checkpoint",
+               str(ckpt), "--out", str(out)]  # fmt: skip
+        if frames_limit:
+            cmd += ["--frames-limit", str(frames_limit)]
+        subprocess.run(cmd, check=True, cwd=REPO)
+    return pd.read_csv(out / "metrics.csv")
+
+
+def bench(ckpts: dict[str, Path], out: Path, threads: int) -> dict:
+    if not out.is_file():
+        cmd = [sys.executable, str(REPO / "benchmarks" / "bench_detector.py"), "--presets",
+               ",".join(f"{k}={p}" for k, p in ckpts.items()), "--repeat", "5", "--threads", str(threads), "--no-spconv",
+               "--json", str(out)]  # fmt: skip
+        subprocess.run(cmd, check=True, cwd=REPO)
+    return json.loads(out.read_text())
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--work", type=Path, default=REPO.parent / "runs", help="WORK_DIR of scripts/train_demo_models.sh")
+    p.add_argument("--iteration", type=int, help="export the iter_<N> snapshots (interim models), not the final")
+    p.add_argument("--frames-limit", type=int, help="evaluate only the first K validation frames")
+    p.add_argument("--threads", type=int, default=2, help="threads of the inference-time benchmark (2)")
+    p.add_argument("--out", type=Path, default=OUT)
+    args = p.parse_args(argv)
+    from workbench.analysis.breakdown import compare_runs
+    from workbench.analysis.plots import plot_range_comparison, save_figure
+
+    work: Path = args.work
+    tag = f"iter_{args.iteration:06d}" if args.iteration else "model"
+    ckpts, logs, metrics, train_cfgs = {}, {}, {}, {}
+    for preset, title in PRESETS.items():
+        run = work / f"run_{preset}"
+        ckpt = run / f"{tag}.safetensors"
+        if not ckpt.is_file():
+            raise SystemExit(f"model_card: {ckpt} not found (train first: bash scripts/train_demo_models.sh)")
+        ckpts[preset] = ckpt
+        log = pd.read_csv(run / "train_log.csv")
+        it = args.iteration or int(log["iteration"].max())
+        logs[title] = log[log["iteration"] <= it]
+        train_cfgs[preset] = json.loads((run / "train_config.json").read_text())
+        metrics[title] = evaluate(ckpt, work / "sim_val", work / f"eval_{preset}_{tag}", args.frames_limit)
+    iteration = args.iteration or int(min(int(lg["iteration"].max()) for lg in logs.values()))
+    n_train = len((work / "sim_train" / "ImageSets" / "train.txt").read_text().split())
+    n_val = len((work / "sim_val" / "ImageSets" / "val.txt").read_text().split())
+    seeds = {}
+    for name in ("sim_train", "sim_val"):
+        cfg_file = work / name / "sim_config.json"
+        seeds[name] = json.loads(cfg_file.read_text())["seed"] if cfg_file.is_file() else "?"
+    per_epoch = -(-n_train // train_cfgs["pop_rcnn_v_lite"]["batch_size"])
+    tc = train_cfgs["pop_rcnn_v_lite"]
+    total = tc["iters"] or tc["epochs"] * per_epoch
+    timing = bench(ckpts, work / f"bench_{tag}.json", args.threads)
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    plot_curves(logs, total, args.out / "training_curves.png")
+    save_figure(plot_range_comparison(metrics), args.out / "range_breakdown.png")
+    for preset, ckpt in ckpts.items():
+        for ext in (".safetensors", ".json"):
+            src = ckpt.with_suffix(ext)
+            size_mb = src.stat().st_size / 1e6
+            if size_mb > LIMIT_MB:
+                raise SystemExit(f"model_card: {src} is {size_mb:.1f} MB, over the {LIMIT_MB:.0f} MB budget")
+            shutil.copy(src, args.out / f"{preset}{ext}")
+
+    (a, ma), (b, mb) = metrics.items()
+    short = {a: "POP", b: "Voxel"}
+    cmp = compare_runs({short[a]: ma, short[b]: mb})
+    train_counts, val_counts = class_counts(work / "sim_train", "train"), class_counts(work / "sim_val", "val")
+    hours = {t: lg["seconds"].sum() / 3600 for t, lg in logs.items()}
+    pop = ma[(ma.metric == "kitti_3d_r40") & (ma.difficulty == "Moderate")]
+    status = []
+    for c, target in TARGETS.items():
+        sel = pop[(pop.category == c) & (pop.iou == STRICT_IOU[c])]
+        v = float(sel.value.iloc[0]) if len(sel) else float("nan")
+        status.append(f"| {c} | {target:.0f} | {fmt(v)} | {'**met**' if v >= target else 'not yet'} |")
+    res = timing["results"]
+    time_rows = "\n".join(
+        f"| {PRESETS[k]} | {r['timings']['total']:.2f} | "
+        + " | ".join(f"{r['timings'].get(s, 0.0):.3f}" for s in STAGES)
+        + f" | {r['peak_rss_mb']:.0f} |"
+        for k, r in res.items()
+    )
+    state = (
+        "final models (end of the schedule)"
+        if tag == "model"
+        else f"**interim snapshots at iteration {iteration} of {total}** — training is not finished"
+    )
+    frames_note = f"the first {args.frames_limit} frames of " if args.frames_limit else ""
+    card = f"""# Demo models
+
+Two detectors trained by this project on its own simulated LiDAR ({state}), shipped so that `inspect`, `serve`,
+`evaluate`, `fp` and the notebooks show a detector that works out of the box. They are the default model of those
+commands (`pop_rcnn_v_lite.safetensors`); pass `--checkpoint assets/models/voxel_rcnn_lite.safetensors` for the
+baseline. Each checkpoint is `safetensors` weights plus its detector config as JSON (strictly validated on load).
+
+| file | preset | parameters | size |
+|---|---|---:|---:|
+""" + "\n".join(
+        f"| `{k}.safetensors` | `{k}` | {_parameters(ckpts[k]):,} | "
+        f"{ckpts[k].stat().st_size / 1e6:.1f} MB |"
+        for k in PRESETS
+    ) + f"""
+
+Generated by `python scripts/model_card.py{' --iteration ' + str(iteration) if args.iteration else ''}` on
+{datetime.date.today().isoformat()}; every number below is read from the files it names.
+
+## Data
+
+Simulated with `detector.data.sim` (ray-cast HDL-64E-like sensor, procedural streets, KITTI layout, labels exact):
+
+| set | command | frames | Car | Pedestrian | Cyclist | other classes |
+|---|---|---:|---:|---:|---:|---:|
+| train | `python -m detector.data.sim --out WORK/sim_train --frames {n_train} --seed {seeds['sim_train']} --split-val 0` | {n_train} | {train_counts['Car']} | {train_counts['Pedestrian']} | {train_counts['Cyclist']} | {sum(train_counts.values()) - sum(train_counts[c] for c in TARGETS)} |
+| validation | `python -m detector.data.sim --out WORK/sim_val --frames {n_val} --seed {seeds['sim_val']} --split-val 1` | {n_val} | {val_counts['Car']} | {val_counts['Pedestrian']} | {val_counts['Cyclist']} | {sum(val_counts.values()) - sum(val_counts[c] for c in TARGETS)} |
+
+The validation set comes from another seed: no frame, street or object is shared with the training set.
+
+## Training
+
+`bash scripts/train_demo_models.sh WORK` runs the whole recipe (resumable; re-run it until both runs are done):
+GT database (`python -m detector.train.gt_database --data WORK/sim_train`), then for both presets, with identical data,
+schedule and seed,
+
+```
+python -m detector.train --preset PRESET --data WORK/sim_train --out WORK/run_PRESET \\
+    {f"--iters {tc['iters']}" if tc['iters'] else f"--epochs {tc['epochs']}"} --batch-size {tc['batch_size']} --lr {tc['lr']} --seed {tc['seed']} --checkpoint-every 100 --keep-every 500
+```
+
+AdamW + one-cycle (peak LR {tc['lr']}, weight decay {tc['weight_decay']}, gradient clip {tc['grad_clip']}), {total}
+iterations of {tc['batch_size']} frames; augmentation: GT sampling ({', '.join(f'{c} {n}' for c, n in tc['augment']['sample_groups'])}),
+flip, rotation ±{np.degrees(tc['augment']['rotation']):.0f}°, scaling {tc['augment']['scaling']}. On this project's
+2-core CPU machine both runs train side by side with one thread each (`OMP_NUM_THREADS=1`).
+
+| model | iterations shipped | compute time (sum of step times) | mean s / iteration |
+|---|---:|---:|---:|
+""" + "\n".join(
+        f"| {t} | {int(lg['iteration'].max())} / {total} | {hours[t]:.1f} h | {lg['seconds'].mean():.2f} |"
+        for t, lg in logs.items()
+    ) + f"""
+
+![training curves](training_curves.png)
+
+## Accuracy on the validation set
+
+`python -m workbench.evaluate --data WORK/sim_val --split val --checkpoint assets/models/PRESET.safetensors --out EVAL`
+on {frames_note}the validation set. † marks cells with fewer than 41 ground-truth boxes (KITTI R40 is biased low
+there and every AP is noisy). These are simulated frames: the numbers are not comparable with the paper's KITTI or
+Waymo results.
+
+### KITTI-style 3D AP R40 (IoU 0.7 / 0.5 / 0.5)
+
+{kitti_table(metrics)}
+
+Acceptance targets of issue 11 (POP-RCNN-V lite, Moderate):
+
+| class | target | measured | |
+|---|---:|---:|---|
+{chr(10).join(status)}
+
+### Waymo-style range breakdown: POP-RCNN-V lite (POP) against Voxel-RCNN lite (Voxel)
+
+AP / APH (%) at IoU 0.7 / 0.5 / 0.5; LEVEL_1 = boxes with more than 5 points, LEVEL_2 = all boxes with points;
+range by the 3D distance of the box centre. The difference POP − Voxel is reported in every cell, whatever its sign.
+
+{range_table(cmp, 'POP', 'Voxel')}
+
+![AP by range](range_breakdown.png)
+
+## CPU inference time per frame
+
+`python benchmarks/bench_detector.py --presets assets/models/pop_rcnn_v_lite.safetensors,assets/models/voxel_rcnn_lite.safetensors --threads {timing['threads']} --no-spconv`
+on the shipped frame `assets/kitti_sim/training/velodyne/000000.bin` (median of 5 runs after a warm-up, {timing['threads']}
+threads, this project's 2-core machine; seconds):
+
+| model | total | backbone3d | bev | rpn | pop_pool | pop_fuse | roi_head | peak RSS (MB) |
+|---|---:|---:|---:|---:|---:|---:|---:|---:|
+{time_rows}
+
+## Limits
+
+- Trained and validated on simulated LiDAR only: expect lower accuracy on real KITTI or Waymo frames (other
+  intensities, ground, clutter and label conventions); fine-tune with `python -m detector.train --preset PRESET` on
+  your data.
+- Narrow `lite` presets sized for CPU training: every stage of the paper's design, far fewer channels than the paper.
+"""
+    from detector.data.io import atomic_write
+
+    with atomic_write(args.out / "README.md") as f:
+        f.write(card)
+    print(f"wrote {args.out / 'README.md'} and the checkpoints of iteration {iteration}")
+    return 0
+
+
+def _parameters(ckpt: Path) -> int:
+    from detector.checkpoint import load_checkpoint
+
+    return sum(p.numel() for p in load_checkpoint(ckpt).parameters())
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,58 @@
+"""scripts/model_card.py on two tiny training runs: checkpoints exported, every table filled from the files."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from detector.checkpoint import load_checkpoint
+from detector.train.augment import AugmentConfig
+from detector.train.loop import TrainConfig, train
+
+sys.path.insert(0, str(Path(__file__).parent))
+from conftest import REPO, tiny_config
+from test_train import _write_frames
+
+
+def _load_script():
+    spec = importlib.util.spec_from_file_location("model_card", REPO / "scripts" / "model_card.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.slow
+def test_model_card_from_two_runs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    work = tmp_path / "work"
+    _write_frames(work / "sim_train", 2)
+    _write_frames(work / "sim_val", 2)
+    tc = TrainConfig(iters=2, batch_size=1, lr=0.01, checkpoint_every=1, keep_every=2, augment=AugmentConfig(False))
+    for k, preset in enumerate(("pop_rcnn_v_lite", "voxel_rcnn_lite")):
+        cfg = replace(tiny_config(), name=preset)
+        train(cfg, work / "sim_train", work / f"run_{preset}", replace(tc, seed=k), progress=False)
+    out = tmp_path / "models"
+    card = _load_script()
+    assert card.main(["--work", str(work), "--iteration", "2", "--out", str(out), "--threads", "1"]) == 0
+    for preset in card.PRESETS:
+        shipped = load_checkpoint(out / f"{preset}.safetensors")
+        assert shipped.cfg.name == preset
+    for png in ("training_curves.png", "range_breakdown.png"):
+        assert (out / png).read_bytes()[:4] == b"\x89PNG"
+    text = (out / "README.md").read_text()
+    assert "interim snapshots at iteration 2 of 2" in text
+    # the range table: every class x level x range, with a signed POP − Voxel difference read from both metrics.csv
+    rows = [ln for ln in text.splitlines() if ln.startswith(("| Car |", "| Pedestrian |", "| Cyclist |"))]
+    assert len([r for r in rows if "LEVEL_" in r]) == 3 * 2 * 4
+    pop = pd.read_csv(work / "eval_pop_rcnn_v_lite_iter_000002" / "metrics.csv")
+    vox = pd.read_csv(work / "eval_voxel_rcnn_lite_iter_000002" / "metrics.csv")
+    sel = {"metric": "waymo_ap", "category": "Car", "difficulty": "LEVEL_2", "range": "all"}
+    a, b = (float(t.loc[(t[list(sel)] == pd.Series(sel)).all(axis=1), "value"].iloc[0]) for t in (pop, vox))
+    car_l2 = next(r for r in rows if r.startswith("| Car | LEVEL_2 | all |"))
+    assert f"{a - b:+.2f}" in car_l2
+    assert "| Car | 75 |" in text and "not yet" in text  # the acceptance status is read, not assumed
+    assert "CPU inference time per frame" in text and "| POP-RCNN-V lite |" in text
