@@ -12,7 +12,7 @@ import pytest
 import rerun as rr
 import torch
 
-from detector.checkpoint import save_checkpoint
+from detector.checkpoint import load_checkpoint, save_checkpoint
 from detector.config import NmsConfig, preset
 from detector.data import io
 from detector.model import PopRcnn
@@ -238,3 +238,20 @@ def test_grid_points_coloured_by_level(tmp_path: Path, checkpoint: Path, scene) 
             rgb = np.stack([(packed >> 24) & 255, (packed >> 16) & 255, (packed >> 8) & 255], axis=1)
             empty = tr.grid.levels[k].empty.reshape(-1).numpy()
             assert (rgb[~empty] == LEVEL_COLORS[k]).all() and (rgb[empty] == 90).all(), name
+
+
+def test_load_demo_model(tmp_path: Path, checkpoint: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import workbench.inspect as wi
+
+    with pytest.raises(ValueError, match="no demo model 'nope'"):
+        wi.load_demo_model("nope")
+    monkeypatch.setitem(wi.DEMO_MODELS, "voxel_rcnn_lite", tmp_path / "missing.safetensors")
+    with pytest.warns(UserWarning, match="UNTRAINED"):
+        untrained = wi.load_demo_model("voxel_rcnn_lite")
+    assert untrained.cfg.name == "voxel_rcnn_lite" and not untrained.training
+    monkeypatch.setitem(wi.DEMO_MODELS, "pop_rcnn_v_lite", checkpoint)
+    shipped = wi.load_demo_model()
+    want = load_checkpoint(checkpoint)  # the weights are the checkpoint's, bit for bit
+    assert shipped.cfg == want.cfg and not shipped.training
+    pairs = zip(shipped.state_dict().values(), want.state_dict().values(), strict=True)
+    assert all(torch.equal(a, b) for a, b in pairs)

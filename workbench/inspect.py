@@ -169,9 +169,8 @@ def load_demo_model(name: str = DEFAULT_PRESET, *, device: str = "cpu"):
     if path.is_file():
         model = load_checkpoint(path, device=device)
     else:
-        warnings.warn(
-            f"no demo model at {path.relative_to(REPO)} yet: preset {name!r} with UNTRAINED weights", stacklevel=2
-        )
+        shown = path.relative_to(REPO) if path.is_relative_to(REPO) else path
+        warnings.warn(f"no demo model at {shown} yet: preset {name!r} with UNTRAINED weights", stacklevel=2)
         model = load_model(name, device=device)
     return model.eval()
 
