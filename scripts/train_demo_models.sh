@@ -32,6 +32,10 @@ fi
 train_one() {
   local name=$1 run="$work/run_$1"
   [[ -f "$run/model.safetensors" ]] && return 0
+  mkdir -p "$run"
+  exec 9>"$run/.lock"  # one trainer per run folder: a second copy of this script waits instead of interleaving
+  flock 9
+  [[ -f "$run/model.safetensors" ]] && return 0
   local resume=()
   [[ -f "$run/state.pt" ]] && resume=(--resume)
   $py -m detector.train --preset "$name" --out "$run" "${train_args[@]}" "${resume[@]}"
@@ -39,7 +43,7 @@ train_one() {
 if [[ "$device" == cpu ]]; then
   pids=()
   for name in "${presets[@]}"; do
-    OMP_NUM_THREADS=1 train_one "$name" > "$work/train_$name.log" 2>&1 &
+    OMP_NUM_THREADS=1 train_one "$name" >> "$work/train_$name.log" 2>&1 &
     pids+=($!)
   done
   for pid in "${pids[@]}"; do wait "$pid"; done
@@ -47,11 +51,5 @@ else
   for name in "${presets[@]}"; do train_one "$name"; done
 fi
 
-# 3. evaluation on the validation set, and export into assets/models/.
-mkdir -p assets/models
-for name in "${presets[@]}"; do
-  $py -m workbench.evaluate --data "$work/sim_val" --split val --checkpoint "$work/run_$name/model.safetensors" \
-    --out "$work/eval_$name" --quiet
-  cp "$work/run_$name/model.safetensors" "assets/models/$name.safetensors"
-  cp "$work/run_$name/model.json" "assets/models/$name.json"
-done
+# 3. evaluation on the validation set, the model card and the export into assets/models/ (scripts/model_card.py).
+$py scripts/model_card.py --work "$work"

@@ -294,6 +294,37 @@ def test_points_in_boxes_equals_brute_force() -> None:
     assert B.count_points_in_boxes(pts, torch.zeros(0, 7)).shape == (0,)
 
 
+@pytest.mark.parametrize("budget", [1 << 23, 7])
+def test_count_points_in_boxes_equals_all_pairs_on_a_scan(budget: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The x-sorted candidate search counts exactly what testing every point against every box counts."""
+    from detector.data.sim import dataset_preset, simulate_frame
+
+    monkeypatch.setattr(B, "_PAIR_BUDGET", budget)  # 7: every box in a chunk of its own
+    frame = simulate_frame(dataset_preset("kitti"), 3, 0)
+    pts = torch.from_numpy(frame.points[:, :3])
+    rng = np.random.default_rng(2)
+    random = np.column_stack(
+        [rng.uniform(0, 60, 60), rng.uniform(-20, 20, 60), rng.uniform(-1.5, 0, 60), rng.uniform(0.3, 6, (60, 3)),
+         rng.uniform(-4, 4, 60)]
+    )  # fmt: skip
+    boxes = torch.from_numpy(np.concatenate([frame.boxes_lidar, random]).astype(np.float32))
+    # points exactly on the side faces of two rotated boxes (float32 and float64)
+    on_faces = []
+    for b in boxes[:2].double():
+        loc = torch.from_numpy(rng.uniform(-1, 1, (4000, 3)))
+        loc[:2000, 0] = torch.sign(loc[:2000, 0])
+        loc[2000:, 1] = torch.sign(loc[2000:, 1])
+        loc = loc * b[3:6] / 2
+        c, s = math.cos(b[6]), math.sin(b[6])
+        world = torch.stack([loc[:, 0] * c - loc[:, 1] * s, loc[:, 0] * s + loc[:, 1] * c, loc[:, 2]], 1)
+        on_faces.append(world + b[:3])
+    for p, bx in ((pts, boxes), (torch.cat(on_faces).float(), boxes), (torch.cat(on_faces), boxes.double())):
+        want = B._inside_mask(p, bx).sum(dim=0)
+        got = B.count_points_in_boxes(p, bx)
+        assert torch.equal(got, want)
+    assert int(B.count_points_in_boxes(pts, boxes[: len(frame.boxes_lidar)]).sum()) > 1000
+
+
 @settings(max_examples=50, deadline=None)
 @given(st.floats(-math.pi, math.pi), st.floats(-30, 30), st.floats(-30, 30))
 def test_points_in_boxes_invariant_under_rigid_motion(yaw: float, tx: float, ty: float) -> None:
