@@ -147,9 +147,14 @@ def resolve_model(checkpoint: str | None, preset_name: str | None, device: str):
         return load_checkpoint(DEMO_CHECKPOINT, device=device), None
     model = load_model(DEFAULT_PRESET, device=device)
     return model, (
-        f"no demo model at {DEMO_CHECKPOINT.relative_to(REPO)} yet: using preset {DEFAULT_PRESET!r} with UNTRAINED "
+        f"no demo model at {_shown(DEMO_CHECKPOINT)} yet: using preset {DEFAULT_PRESET!r} with UNTRAINED "
         "weights (the stages are real, the detections are not)"
     )
+
+
+def _shown(path: Path) -> Path:
+    """``path`` relative to the repository when it lies inside it (for messages)."""
+    return path.relative_to(REPO) if path.is_relative_to(REPO) else path
 
 
 def load_demo_model(name: str = DEFAULT_PRESET, *, device: str = "cpu"):
@@ -169,8 +174,7 @@ def load_demo_model(name: str = DEFAULT_PRESET, *, device: str = "cpu"):
     if path.is_file():
         model = load_checkpoint(path, device=device)
     else:
-        shown = path.relative_to(REPO) if path.is_relative_to(REPO) else path
-        warnings.warn(f"no demo model at {shown} yet: preset {name!r} with UNTRAINED weights", stacklevel=2)
+        warnings.warn(f"no demo model at {_shown(path)} yet: preset {name!r} with UNTRAINED weights", stacklevel=2)
         model = load_model(name, device=device)
     return model.eval()
 
