@@ -114,6 +114,15 @@ def plot_curves(logs: dict[str, pd.DataFrame], total: int, path: Path) -> None:
     save_figure(fig, path)
 
 
+def precise(ckpt: Path, work: Path, out: Path, frames: int) -> Path:
+    """``ckpt`` with its BatchNorm statistics recomputed on the first ``frames`` training frames (kept in ``out``)."""
+    if not out.is_file():
+        cmd = [sys.executable, "-m", "detector.train.precise_bn", "--checkpoint", str(ckpt), "--data",
+               str(work / "sim_train"), "--frames", str(frames), "--out", str(out)]  # fmt: skip
+        subprocess.run(cmd, check=True, cwd=REPO)
+    return out
+
+
 def evaluate(ckpt: Path, data: Path, out: Path, frames_limit: int | None) -> pd.DataFrame:
     if not (out / "metrics.csv").is_file():
         cmd = [sys.executable, "-m", "workbench.evaluate", "--data", str(data), "--split", "val", "--checkpoint",
@@ -140,6 +149,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--frames-limit", type=int, help="evaluate only the first K validation frames")
     p.add_argument("--threads", type=int, default=2, help="threads of the inference-time benchmark (2)")
     p.add_argument("--out", type=Path, default=OUT)
+    p.add_argument("--precise-bn", type=int, default=64, help="training frames for precise BN (0 = keep the EMA)")
     args = p.parse_args(argv)
     from workbench.analysis.breakdown import compare_runs
     from workbench.analysis.plots import plot_range_comparison, save_figure
@@ -152,12 +162,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         ckpt = run / f"{tag}.safetensors"
         if not ckpt.is_file():
             raise SystemExit(f"model_card: {ckpt} not found (train first: bash scripts/train_demo_models.sh)")
+        if args.precise_bn:
+            ckpt = precise(ckpt, work, work / "export" / f"{preset}_{tag}_pbn{args.precise_bn}.safetensors", args.precise_bn)
         ckpts[preset] = ckpt
         log = pd.read_csv(run / "train_log.csv")
         it = args.iteration or int(log["iteration"].max())
         logs[title] = log[log["iteration"] <= it]
         train_cfgs[preset] = json.loads((run / "train_config.json").read_text())
-        metrics[title] = evaluate(ckpt, work / "sim_val", work / f"eval_{preset}_{tag}", args.frames_limit)
+        metrics[title] = evaluate(ckpt, work / "sim_val", work / f"eval_{ckpt.stem}", args.frames_limit)
     iteration = args.iteration or int(min(int(lg["iteration"].max()) for lg in logs.values()))
     n_train = len((work / "sim_train" / "ImageSets" / "train.txt").read_text().split())
     n_val = len((work / "sim_val" / "ImageSets" / "val.txt").read_text().split())
@@ -168,7 +180,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     per_epoch = -(-n_train // train_cfgs["pop_rcnn_v_lite"]["batch_size"])
     tc = train_cfgs["pop_rcnn_v_lite"]
     total = tc["iters"] or tc["epochs"] * per_epoch
-    timing = bench(ckpts, work / f"bench_{tag}.json", args.threads)
+    timing = bench(ckpts, work / f"bench_{tag}_pbn{args.precise_bn}.json", args.threads)
 
     args.out.mkdir(parents=True, exist_ok=True)
     plot_curves(logs, total, args.out / "training_curves.png")
@@ -255,9 +267,20 @@ flip, rotation ±{np.degrees(tc['augment']['rotation']):.0f}°, scaling {tc['aug
 """ + "\n".join(
         f"| {t} | {int(lg['iteration'].max())} / {total} | {hours[t]:.1f} h | {lg['seconds'].mean():.2f} |"
         for t, lg in logs.items()
-    ) + f"""
+    ) + """
 
 ![training curves](training_curves.png)
+
+""" + (
+        f"""Before export, each model's BatchNorm statistics are recomputed with its final weights on the first
+{args.precise_bn} training frames (precise BN: `python -m detector.train.precise_bn --checkpoint RUN/{tag}.safetensors
+--data WORK/sim_train --frames {args.precise_bn} --out OUT.safetensors`; the weights are unchanged). Mid-schedule, the
+moving averages that BatchNorm keeps lag the weights badly enough to break the eval-mode network; see
+`detector/train/precise_bn.py` for the measurement.
+"""
+        if args.precise_bn
+        else "BatchNorm statistics are the training run's moving averages.\n"
+    ) + f"""
 
 ## Accuracy on the validation set
 

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+import torch
 
 from detector.checkpoint import load_checkpoint
 from detector.train.augment import AugmentConfig
@@ -45,11 +46,16 @@ def test_model_card_from_two_runs(tmp_path: Path, capsys: pytest.CaptureFixture[
         assert (out / png).read_bytes()[:4] == b"\x89PNG"
     text = (out / "README.md").read_text()
     assert "interim snapshots at iteration 2 of 2" in text
+    assert "precise BN" in text  # the shipped weights are the snapshot's, with recomputed BatchNorm statistics
+    for preset in card.PRESETS:
+        raw = load_checkpoint(work / f"run_{preset}" / "iter_000002.safetensors").state_dict()
+        shipped = load_checkpoint(out / f"{preset}.safetensors").state_dict()
+        assert all(torch.equal(raw[k], v) for k, v in shipped.items() if "running" not in k and "num_batches" not in k)
     # the range table: every class x level x range, with a signed POP − Voxel difference read from both metrics.csv
     rows = [ln for ln in text.splitlines() if ln.startswith(("| Car |", "| Pedestrian |", "| Cyclist |"))]
     assert len([r for r in rows if "LEVEL_" in r]) == 3 * 2 * 4
-    pop = pd.read_csv(work / "eval_pop_rcnn_v_lite_iter_000002" / "metrics.csv")
-    vox = pd.read_csv(work / "eval_voxel_rcnn_lite_iter_000002" / "metrics.csv")
+    pop = pd.read_csv(work / "eval_pop_rcnn_v_lite_iter_000002_pbn64" / "metrics.csv")
+    vox = pd.read_csv(work / "eval_voxel_rcnn_lite_iter_000002_pbn64" / "metrics.csv")
     sel = {"metric": "waymo_ap", "category": "Car", "difficulty": "LEVEL_2", "range": "all"}
     a, b = (float(t.loc[(t[list(sel)] == pd.Series(sel)).all(axis=1), "value"].iloc[0]) for t in (pop, vox))
     car_l2 = next(r for r in rows if r.startswith("| Car | LEVEL_2 | all |"))

@@ -17,7 +17,7 @@ import pytest
 import torch
 
 from detector.boxes import count_points_in_boxes, iou_3d
-from detector.checkpoint import load_checkpoint
+from detector.checkpoint import load_checkpoint, save_checkpoint
 from detector.cli import UsageError
 from detector.config import PRESETS, AnchorConfig, NmsConfig, RoiHeadConfig, RpnConfig, preset
 from detector.model import PopRcnn
@@ -421,3 +421,56 @@ def test_dataloader_workers_give_the_same_run(tiny_data: Path, tmp_path: Path) -
     a = train(tiny_config(), tiny_data, tmp_path / "w0", tc, progress=False)
     b = train(tiny_config(), tiny_data, tmp_path / "w2", replace(tc, num_workers=2), progress=False)
     assert all(torch.equal(p, q) for p, q in zip(a.state_dict().values(), b.state_dict().values(), strict=True))
+
+
+# ------------------------------------------------------------------------------------------------ precise BN
+
+
+def test_precise_bn_is_the_average_of_batch_statistics(tiny_data: Path) -> None:
+    from detector.train.precise_bn import frame_batches, update_bn_stats
+
+    torch.manual_seed(0)
+    model = PopRcnn(tiny_config())
+    bn = model.backbone.conv_input[1]
+    assert isinstance(bn, torch.nn.BatchNorm1d)
+    bn.running_mean.fill_(100.0)  # stale statistics
+    momentum = bn.momentum
+    seen: list[torch.Tensor] = []
+    hook = bn.register_forward_hook(lambda m, inp, out: seen.append(inp[0].detach().clone()))
+    weights = {k: v.clone() for k, v in model.state_dict().items() if "running" not in k and "num_batches" not in k}
+    model.train()
+    n = update_bn_stats(model, frame_batches(tiny_data, "train", 4, 2))
+    hook.remove()
+    assert n == 2 and len(seen) == 2
+    want_mean = torch.stack([x.mean(dim=0) for x in seen]).mean(dim=0)
+    want_var = torch.stack([x.var(dim=0, unbiased=True) for x in seen]).mean(dim=0)
+    assert torch.allclose(bn.running_mean, want_mean, atol=1e-5)
+    assert torch.allclose(bn.running_var, want_var, rtol=1e-4, atol=1e-6)
+    assert model.training and bn.momentum == momentum  # mode and momentum restored
+    after = model.state_dict()
+    assert all(torch.equal(after[k], v) for k, v in weights.items())  # weights untouched
+    # no batch: nothing changes
+    before = bn.running_mean.clone()
+    assert update_bn_stats(model, iter(())) == 0 and torch.equal(bn.running_mean, before)
+
+
+def test_precise_bn_cli(tiny_data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from detector.train.precise_bn import main as precise_main
+
+    torch.manual_seed(0)
+    ckpt = save_checkpoint(PopRcnn(tiny_config()).eval(), tmp_path / "in.safetensors")
+    out = tmp_path / "out.safetensors"
+    assert precise_main(["--checkpoint", str(ckpt), "--data", str(tiny_data), "--frames", "2", "--out", str(out)]) == 0
+    assert "wrote" in capsys.readouterr().out
+    a, b = load_checkpoint(ckpt), load_checkpoint(out)
+    assert not torch.equal(a.backbone.conv_input[1].running_mean, b.backbone.conv_input[1].running_mean)
+    assert torch.equal(a.backbone.conv_input[0].weight, b.backbone.conv_input[0].weight)
+    for argv, msg in (
+        (["--frames", "0", "--out", str(tmp_path / "x.safetensors")], "at least 1"),
+        (["--split", "nope", "--out", str(tmp_path / "x.safetensors")], "no split 'nope'"),
+        (["--out", str(tmp_path / "x.pt")], "must end in .safetensors"),
+    ):
+        assert precise_main(["--checkpoint", str(ckpt), "--data", str(tiny_data), *argv]) == 2
+        err = capsys.readouterr().err.strip()
+        assert msg in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "x.safetensors").exists()

@@ -1,0 +1,121 @@
+"""Precise BatchNorm: recompute every BatchNorm's running statistics with the weights as they are.
+
+``python -m detector.train.precise_bn --checkpoint IN.safetensors --data DIR [--split train] [--frames 64] --out OUT``
+
+BatchNorm normalises with batch statistics while training and with running statistics in eval mode; those are an
+exponential moving average (momentum 0.01 in the backbones, OpenPCDet's) of batch statistics gathered while the
+weights kept moving. Mid-schedule, at a high learning rate, the average lags the weights, and the small per-layer
+mismatches compound through twenty-odd BN layers: on this project's demo recipe, POP-RCNN-V lite at iteration 1000 of
+6000 scored 0.0 Car 3D AP R40 (Moderate, 20 validation frames) with its moving averages — its RPN scored every
+proposal 1.0 — and 52.4 once the statistics were recomputed on 40 training frames. At the end of a one-cycle schedule
+the learning rate is near zero and the averages catch up, so final checkpoints need this less; snapshots and periodic
+validations need it.
+
+The recomputation is PreciseBN (Wu & Johnson, "Rethinking 'Batch' in BatchNorm", 2021, §3; Detectron2's
+``PreciseBN`` hook): reset the statistics, run the model in eval mode (test-time proposals and RoIs) with only the BN
+layers using batch statistics, under ``torch.no_grad``, and let each BN keep the cumulative average over the batches
+(``momentum=None``). The weights are untouched; the frames are read as they are (no augmentation).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator, Sequence
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from detector.cli import ArgumentParser, UsageError, parse, run_guarded
+from detector.stages import PointBatch
+
+__all__ = ["main", "update_bn_stats"]
+
+
+def update_bn_stats(model: nn.Module, batches: Iterable[PointBatch], *, progress: bool = False) -> int:
+    """Replace the running statistics of every BatchNorm in ``model`` by their average over ``batches``.
+
+    Returns the number of batches used. The model comes back in the train/eval mode it was in, with its BN momenta
+    restored; without any batch its statistics are left as they were.
+    """
+    from tqdm.auto import tqdm
+
+    bns = [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+    saved = [(m.momentum, m.running_mean.clone(), m.running_var.clone(), m.num_batches_tracked.clone()) for m in bns]
+    was_training = model.training
+    model.eval()
+    for m in bns:
+        m.reset_running_stats()
+        m.momentum = None  # cumulative average over the batches
+        m.train()
+    n = 0
+    try:
+        with torch.no_grad():
+            for batch in tqdm(batches, desc="precise BN", unit="batch", disable=not progress):
+                model(batch)
+                n += 1
+    finally:
+        for m, (momentum, mean, var, tracked) in zip(bns, saved, strict=True):
+            m.momentum = momentum
+            if n == 0:
+                m.running_mean.copy_(mean)
+                m.running_var.copy_(var)
+                m.num_batches_tracked.copy_(tracked)
+        model.train(was_training)
+    return n
+
+
+def frame_batches(
+    data: str | Path, split: str, frames: int, batch_size: int, device: str = "cpu"
+) -> Iterator[PointBatch]:
+    """The first ``frames`` frames of a KITTI-layout split as :class:`PointBatch` es of ``batch_size`` frames.
+
+    The dataset is opened (and a bad folder or split reported) at the call; frames are read as the batches are taken.
+    """
+    from detector.data.kitti import KittiDataset
+
+    ds = KittiDataset(data, split=split)
+    ids = ds.ids[:frames]
+
+    def batches() -> Iterator[PointBatch]:
+        for i in range(0, len(ids), batch_size):
+            pts = [torch.from_numpy(ds.frame(f).points).to(device) for f in ids[i : i + batch_size]]
+            yield PointBatch.collate(pts)
+
+    return batches()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the exit status."""
+    p = ArgumentParser(prog="python -m detector.train.precise_bn", description=__doc__.split("\n\n")[0])
+    p.add_argument("--checkpoint", required=True, help="input .safetensors checkpoint")
+    p.add_argument("--data", required=True, help="KITTI-layout dataset root (frames the model was trained on)")
+    p.add_argument("--split", default="train", help="ImageSets split to read frames from (default train)")
+    p.add_argument("--frames", type=int, default=64, help="frames to average over (default 64)")
+    p.add_argument("--batch-size", type=int, default=2, help="frames per batch, as in training (default 2)")
+    p.add_argument("--out", required=True, help="output .safetensors checkpoint (may equal --checkpoint)")
+    p.add_argument("--device", default="cpu")
+    args = parse(p, argv)
+
+    def body() -> int:
+        from detector.checkpoint import load_checkpoint, save_checkpoint
+
+        if args.frames < 1 or args.batch_size < 1:
+            raise UsageError("--frames and --batch-size must be at least 1")
+        if not str(args.out).endswith(".safetensors"):
+            raise UsageError(f"{args.out}: --out must end in .safetensors")
+        model = load_checkpoint(args.checkpoint, device=args.device)
+        n = update_bn_stats(model, frame_batches(args.data, args.split, args.frames, args.batch_size, args.device),
+                            progress=True)  # fmt: skip
+        if n == 0:
+            raise UsageError(f"{args.data}: split {args.split!r} has no frames")
+        save_checkpoint(model.eval(), args.out)
+        print(f"wrote {args.out} (BatchNorm statistics of {n} batches of {args.batch_size} frames)")
+        return 0
+
+    return run_guarded(p.prog, body)
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())
