@@ -105,7 +105,7 @@ def plot_curves(logs: dict[str, pd.DataFrame], total: int, path: Path) -> None:
             ax.plot(log["iteration"], y.rolling(w, min_periods=1).mean(), color=colour, label=title)
             ax.set_title(f"{name} (moving mean of {w})")
         axes[3].plot(log["iteration"], log["lr"], color=colour, label=title)
-    axes[3].set_title(f"learning rate (one cycle over {total} iterations)")
+    axes[3].set_title(f"learning rate (one cycle, {total} it.)")
     for ax in axes:
         ax.set_xlabel("iteration")
         ax.grid(alpha=0.3)
