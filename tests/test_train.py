@@ -308,13 +308,15 @@ def test_resume_reproduces_the_uninterrupted_run(tiny_data: Path, tmp_path: Path
     cfg = tiny_config()
     tc = replace(_tc(4), augment=AugmentConfig(gt_sampling=False))  # with random flip / rotation / scaling
     straight = train(cfg, tiny_data, tmp_path / "a", tc, progress=False)
-    train(cfg, tiny_data, tmp_path / "b", tc, progress=False, stop_after=2)
+    # killed after iteration 3 with the last resume point at 2: iteration 3 is trained again and logged once
+    train(cfg, tiny_data, tmp_path / "b", replace(tc, checkpoint_every=2), progress=False, stop_after=3)
+    assert len(np.genfromtxt(tmp_path / "b" / "train_log.csv", delimiter=",", names=True)) == 3
     resumed = train(cfg, tiny_data, tmp_path / "b", tc, resume=True, progress=False)
     for (k, p), q in zip(straight.state_dict().items(), resumed.state_dict().values(), strict=True):
         assert torch.equal(p, q), k
     a = np.genfromtxt(tmp_path / "a" / "train_log.csv", delimiter=",", names=True)
     b = np.genfromtxt(tmp_path / "b" / "train_log.csv", delimiter=",", names=True)
-    assert np.array_equal(a["total"], b["total"]) and len(b) == 4
+    assert np.array_equal(a["total"], b["total"]) and b["iteration"].tolist() == [1, 2, 3, 4]
     final = load_checkpoint(tmp_path / "a" / "model.safetensors")
     assert all(
         torch.equal(p, q) for p, q in zip(final.state_dict().values(), straight.state_dict().values(), strict=True)

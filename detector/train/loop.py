@@ -225,6 +225,8 @@ def train(
     log_file = None
     if dist.main:
         new = not log_path.exists() or not resume
+        if not new:
+            _truncate_log(log_path, start)
         log_file = open(log_path, "w" if new else "a", newline="")
         writer = csv.writer(log_file)
         if new:
@@ -280,6 +282,16 @@ def train(
             log_file.close()
         if dist.world > 1 and torch.distributed.is_initialized():
             torch.distributed.barrier()
+
+
+def _truncate_log(path: Path, last: int) -> None:
+    """Drop the log rows written after the resume point (iterations > ``last`` were trained again, not kept)."""
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    kept = rows[:1] + [r for r in rows[1:] if r and r[0].isdigit() and int(r[0]) <= last]
+    if len(kept) != len(rows):
+        with atomic_write(path, "w") as f:
+            csv.writer(f).writerows(kept)
 
 
 #: TrainConfig fields a resumed run may change: they do not touch the optimisation, the data or the schedule.
