@@ -4,10 +4,14 @@
 
 Reads the run folders of ``scripts/train_demo_models.sh`` (``WORK/run_<preset>/``): the final ``model.safetensors`` of
 each run, or with ``--iteration N`` the snapshot ``iter_<N>.safetensors`` of both (an interim model, labelled so in
-the card). Then, for both presets side by side, it
+the card). By default the exported weights are the average of the run's kept snapshots from half the shipped
+iteration on (SWA, ``python -m detector.train.swa``; ``--swa-from K`` moves the start, ``--swa-from 0`` exports the
+snapshot alone), and every export gets its BatchNorm statistics recomputed (precise BN). Then, for both presets side by
+side, it
 
-1. evaluates each checkpoint on ``WORK/sim_val`` with ``python -m workbench.evaluate`` (kept in
-   ``WORK/eval_<preset>_<iteration>/``; skipped when its ``metrics.csv`` exists);
+1. evaluates each exported checkpoint on ``WORK/sim_val`` with ``python -m workbench.evaluate`` (kept in
+   ``WORK/eval_<export>/``; skipped when its ``metrics.csv`` exists), and with SWA the snapshot alone too, for
+   reference;
 2. measures CPU inference time per frame with ``benchmarks/bench_detector.py`` on the shipped demo frame;
 3. plots the training curves from ``train_log.csv`` (``training_curves.png``) and the Waymo-style AP by range
    (``range_breakdown.png``);
@@ -123,6 +127,21 @@ def precise(ckpt: Path, work: Path, out: Path, frames: int) -> Path:
     return out
 
 
+def snapshots(run: Path, start: int, stop: int) -> list[Path]:
+    """The kept snapshots ``iter_<N>.safetensors`` of a run with ``start <= N <= stop``, in order."""
+    found = sorted((int(p.stem.split("_")[1]), p) for p in run.glob("iter_*.safetensors") if p.stem[5:].isdigit())
+    return [p for n, p in found if start <= n <= stop]
+
+
+def swa(ckpts: list[Path], work: Path, out: Path, frames: int) -> Path:
+    """The mean of ``ckpts`` with recomputed BatchNorm statistics (``python -m detector.train.swa``; kept in ``out``)."""
+    if not out.is_file():
+        cmd = [sys.executable, "-m", "detector.train.swa", "--checkpoints", *map(str, ckpts), "--data",
+               str(work / "sim_train"), "--frames", str(frames), "--out", str(out)]  # fmt: skip
+        subprocess.run(cmd, check=True, cwd=REPO)
+    return out
+
+
 def evaluate(ckpt: Path, data: Path, out: Path, frames_limit: int | None) -> pd.DataFrame:
     if not (out / "metrics.csv").is_file():
         cmd = [sys.executable, "-m", "workbench.evaluate", "--data", str(data), "--split", "val", "--checkpoint",
@@ -150,25 +169,44 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=2, help="threads of the inference-time benchmark (2)")
     p.add_argument("--out", type=Path, default=OUT)
     p.add_argument("--precise-bn", type=int, default=64, help="training frames for precise BN (0 = keep the EMA)")
+    p.add_argument("--swa-from", type=int, help="average the snapshots from this iteration on (default: half the "
+                   "shipped iteration; 0 = the snapshot alone)")  # fmt: skip
     args = p.parse_args(argv)
     from workbench.analysis.breakdown import compare_runs
     from workbench.analysis.plots import plot_range_comparison, save_figure
 
     work: Path = args.work
     tag = f"iter_{args.iteration:06d}" if args.iteration else "model"
-    ckpts, logs, metrics, train_cfgs = {}, {}, {}, {}
+    ckpts, logs, metrics, train_cfgs, alone, averaged = {}, {}, {}, {}, {}, {}
     for preset, title in PRESETS.items():
         run = work / f"run_{preset}"
         ckpt = run / f"{tag}.safetensors"
         if not ckpt.is_file():
             raise SystemExit(f"model_card: {ckpt} not found (train first: bash scripts/train_demo_models.sh)")
-        if args.precise_bn:
-            ckpt = precise(ckpt, work, work / "export" / f"{preset}_{tag}_pbn{args.precise_bn}.safetensors", args.precise_bn)
-        ckpts[preset] = ckpt
         log = pd.read_csv(run / "train_log.csv")
         it = args.iteration or int(log["iteration"].max())
         logs[title] = log[log["iteration"] <= it]
         train_cfgs[preset] = json.loads((run / "train_config.json").read_text())
+        swa_from = it // 2 if args.swa_from is None else args.swa_from
+        snaps = snapshots(run, swa_from, it) if swa_from else []
+        if tag == "model" and snaps and snaps[-1].stem != f"iter_{it:06d}":
+            snaps.append(ckpt)  # the final weights, when --keep-every does not divide the schedule
+        plain = ckpt
+        if args.precise_bn:
+            name = f"{preset}_{tag}_pbn{args.precise_bn}.safetensors"
+            plain = precise(ckpt, work, work / "export" / name, args.precise_bn)
+        if len(snaps) > 1:
+            if not args.precise_bn:
+                raise SystemExit("model_card: averaged weights need recomputed BatchNorm statistics (--precise-bn > 0)")
+            name = f"{preset}_{tag}_swa{swa_from}_pbn{args.precise_bn}.safetensors"
+            ckpt = swa(snaps, work, work / "export" / name, args.precise_bn)
+            averaged[preset] = [int(p.stem.split("_")[1]) if p.stem.startswith("iter_") else it for p in snaps]
+            alone[f"{title}, iteration {it} alone (not shipped)"] = evaluate(
+                plain, work / "sim_val", work / f"eval_{plain.stem}", args.frames_limit
+            )
+        else:
+            ckpt = plain
+        ckpts[preset] = ckpt
         metrics[title] = evaluate(ckpt, work / "sim_val", work / f"eval_{ckpt.stem}", args.frames_limit)
     iteration = args.iteration or int(min(int(lg["iteration"].max()) for lg in logs.values()))
     n_train = len((work / "sim_train" / "ImageSets" / "train.txt").read_text().split())
@@ -180,7 +218,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     per_epoch = -(-n_train // train_cfgs["pop_rcnn_v_lite"]["batch_size"])
     tc = train_cfgs["pop_rcnn_v_lite"]
     total = tc["iters"] or tc["epochs"] * per_epoch
-    timing = bench(ckpts, work / f"bench_{tag}_pbn{args.precise_bn}.json", args.threads)
+    timing = bench(ckpts, work / f"bench_{ckpts['pop_rcnn_v_lite'].stem}.json", args.threads)
 
     args.out.mkdir(parents=True, exist_ok=True)
     plot_curves(logs, total, args.out / "training_curves.png")
@@ -216,7 +254,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         if tag == "model"
         else f"**interim snapshots at iteration {iteration} of {total}** — training is not finished"
     )
+    if averaged:
+        state += "; weights averaged over the snapshots at iterations " + ", ".join(
+            map(str, averaged["pop_rcnn_v_lite"])
+        )
     frames_note = f"the first {args.frames_limit} frames of " if args.frames_limit else ""
+    swa_text = ""
+    if averaged:
+        snaps_txt = ", ".join(map(str, averaged["pop_rcnn_v_lite"]))
+        swa_text = f"""The shipped weights are the mean of each run's snapshots at iterations {snaps_txt} (stochastic weight
+averaging, Izmailov et al. 2018: `python -m detector.train.swa --checkpoints RUN/iter_*.safetensors --data WORK/sim_train
+--frames {args.precise_bn} --out OUT.safetensors`; the same iterations for both models, chosen by a rule fixed in
+`scripts/model_card.py` — every kept snapshot from half the shipped iteration on — not by their validation scores).
+At a high learning rate each snapshot carries a bias of its own in z and heading that the average cancels; the KITTI
+table lists the last snapshot alone for comparison.
+
+"""
     card = f"""# Demo models
 
 Two detectors trained by this project on its own simulated LiDAR ({state}), shipped so that `inspect`, `serve`,
@@ -232,7 +285,7 @@ baseline. Each checkpoint is `safetensors` weights plus its detector config as J
         for k in PRESETS
     ) + f"""
 
-Generated by `python scripts/model_card.py{' --iteration ' + str(iteration) if args.iteration else ''}` on
+Generated by `python scripts/model_card.py{' --iteration ' + str(iteration) if args.iteration else ''}{'' if args.swa_from is None else f' --swa-from {args.swa_from}'}` on
 {datetime.date.today().isoformat()}; every number below is read from the files it names.
 
 ## Data
@@ -271,7 +324,7 @@ flip, rotation ±{np.degrees(tc['augment']['rotation']):.0f}°, scaling {tc['aug
 
 ![training curves](training_curves.png)
 
-""" + (
+""" + swa_text + (
         f"""Before export, each model's BatchNorm statistics are recomputed with its final weights on the first
 {args.precise_bn} training frames (precise BN: `python -m detector.train.precise_bn --checkpoint RUN/{tag}.safetensors
 --data WORK/sim_train --frames {args.precise_bn} --out OUT.safetensors`; the weights are unchanged). Mid-schedule, the
@@ -291,7 +344,7 @@ Waymo results.
 
 ### KITTI-style 3D AP R40 (IoU 0.7 / 0.5 / 0.5)
 
-{kitti_table(metrics)}
+{kitti_table({**metrics, **alone})}
 
 Acceptance targets of issue 11 (POP-RCNN-V lite, Moderate):
 

@@ -32,7 +32,7 @@ def test_model_card_from_two_runs(tmp_path: Path, capsys: pytest.CaptureFixture[
     work = tmp_path / "work"
     _write_frames(work / "sim_train", 2)
     _write_frames(work / "sim_val", 2)
-    tc = TrainConfig(iters=2, batch_size=1, lr=0.01, checkpoint_every=1, keep_every=2, augment=AugmentConfig(False))
+    tc = TrainConfig(iters=2, batch_size=1, lr=0.01, checkpoint_every=1, keep_every=1, augment=AugmentConfig(False))
     for k, preset in enumerate(("pop_rcnn_v_lite", "voxel_rcnn_lite")):
         cfg = replace(tiny_config(), name=preset)
         train(cfg, work / "sim_train", work / f"run_{preset}", replace(tc, seed=k), progress=False)
@@ -45,20 +45,36 @@ def test_model_card_from_two_runs(tmp_path: Path, capsys: pytest.CaptureFixture[
     for png in ("training_curves.png", "range_breakdown.png"):
         assert (out / png).read_bytes()[:4] == b"\x89PNG"
     text = (out / "README.md").read_text()
-    assert "interim snapshots at iteration 2 of 2" in text
-    assert "precise BN" in text  # the shipped weights are the snapshot's, with recomputed BatchNorm statistics
+    state = "interim snapshots at iteration 2 of 2** — training is not finished; weights averaged over the snapshots"
+    assert f"{state} at iterations 1, 2" in text
+    assert "precise BN" in text and "detector.train.swa" in text
+    # SWA by default: the shipped weights are the mean of the snapshots from half the iteration on (here 1 and 2) ...
     for preset in card.PRESETS:
-        raw = load_checkpoint(work / f"run_{preset}" / "iter_000002.safetensors").state_dict()
-        shipped = load_checkpoint(out / f"{preset}.safetensors").state_dict()
-        assert all(torch.equal(raw[k], v) for k, v in shipped.items() if "running" not in k and "num_batches" not in k)
+        snaps = [load_checkpoint(work / f"run_{preset}" / f"iter_00000{i}.safetensors").state_dict() for i in (1, 2)]
+        shipped = dict(load_checkpoint(out / f"{preset}.safetensors").named_parameters())
+        assert all(torch.allclose(v, (snaps[0][k] + snaps[1][k]) / 2, atol=1e-6) for k, v in shipped.items())
+        assert not all(torch.equal(v, snaps[1][k]) for k, v in shipped.items())
+    # ... and the snapshot alone is evaluated beside it, for reference
+    assert "| POP-RCNN-V lite, iteration 2 alone (not shipped) |" in text
+    assert (work / "eval_pop_rcnn_v_lite_iter_000002_pbn64" / "metrics.csv").is_file()
     # the range table: every class x level x range, with a signed POP − Voxel difference read from both metrics.csv
     rows = [ln for ln in text.splitlines() if ln.startswith(("| Car |", "| Pedestrian |", "| Cyclist |"))]
     assert len([r for r in rows if "LEVEL_" in r]) == 3 * 2 * 4
-    pop = pd.read_csv(work / "eval_pop_rcnn_v_lite_iter_000002_pbn64" / "metrics.csv")
-    vox = pd.read_csv(work / "eval_voxel_rcnn_lite_iter_000002_pbn64" / "metrics.csv")
+    pop = pd.read_csv(work / "eval_pop_rcnn_v_lite_iter_000002_swa1_pbn64" / "metrics.csv")
+    vox = pd.read_csv(work / "eval_voxel_rcnn_lite_iter_000002_swa1_pbn64" / "metrics.csv")
     sel = {"metric": "waymo_ap", "category": "Car", "difficulty": "LEVEL_2", "range": "all"}
     a, b = (float(t.loc[(t[list(sel)] == pd.Series(sel)).all(axis=1), "value"].iloc[0]) for t in (pop, vox))
     car_l2 = next(r for r in rows if r.startswith("| Car | LEVEL_2 | all |"))
     assert f"{a - b:+.2f}" in car_l2
     assert "| Car | 75 |" in text and "not yet" in text  # the acceptance status is read, not assumed
     assert "CPU inference time per frame" in text and "| POP-RCNN-V lite |" in text
+    # --swa-from 0: the snapshot alone, with recomputed BatchNorm statistics
+    out0 = tmp_path / "models0"
+    argv = ["--work", str(work), "--iteration", "2", "--out", str(out0), "--threads", "1", "--swa-from", "0"]
+    assert card.main(argv) == 0
+    text0 = (out0 / "README.md").read_text()
+    assert "weights averaged" not in text0 and "alone (not shipped)" not in text0 and "--swa-from 0" in text0
+    for preset in card.PRESETS:
+        raw = load_checkpoint(work / f"run_{preset}" / "iter_000002.safetensors").state_dict()
+        shipped = load_checkpoint(out0 / f"{preset}.safetensors").state_dict()
+        assert all(torch.equal(raw[k], v) for k, v in shipped.items() if "running" not in k and "num_batches" not in k)

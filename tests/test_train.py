@@ -476,3 +476,60 @@ def test_precise_bn_cli(tiny_data: Path, tmp_path: Path, capsys: pytest.CaptureF
         err = capsys.readouterr().err.strip()
         assert msg in err and len(err.splitlines()) == 1
     assert not (tmp_path / "x.safetensors").exists()
+
+
+def test_swa_averages_the_weights_and_recomputes_bn(tiny_data: Path, tmp_path: Path) -> None:
+    from detector.train.precise_bn import frame_batches, update_bn_stats
+    from detector.train.swa import average_checkpoints
+
+    paths = []
+    for seed in range(3):
+        torch.manual_seed(seed)
+        paths.append(save_checkpoint(PopRcnn(tiny_config()).eval(), tmp_path / f"s{seed}.safetensors"))
+    avg = average_checkpoints(paths)
+    states = [load_checkpoint(p).state_dict() for p in paths]
+    params = dict(avg.named_parameters())
+    assert params
+    for k, v in params.items():  # the oracle: the plain mean over the snapshots
+        assert torch.allclose(v, sum(s[k] for s in states) / 3, atol=1e-6), k
+    assert not avg.training
+    # one snapshot: itself
+    one = average_checkpoints(paths[:1])
+    assert all(torch.equal(v, states[0][k]) for k, v in one.named_parameters())
+    # BN statistics recomputed for the averaged weights
+    update_bn_stats(avg, frame_batches(tiny_data, "train", 2, 2))
+    bn = avg.backbone.conv_input[1]
+    assert not torch.equal(bn.running_mean, states[0]["backbone.conv_input.1.running_mean"])
+    with pytest.raises(UsageError, match="at least one"):
+        average_checkpoints([])
+    other = save_checkpoint(PopRcnn(replace(tiny_config(), name="other")).eval(), tmp_path / "o.safetensors")
+    with pytest.raises(UsageError, match="only snapshots of one run"):
+        average_checkpoints([paths[0], other])
+
+
+def test_swa_cli(tiny_data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from safetensors import safe_open
+
+    from detector.train.swa import main as swa_main
+
+    paths = []
+    for seed in range(2):
+        torch.manual_seed(seed)
+        paths.append(str(save_checkpoint(PopRcnn(tiny_config()).eval(), tmp_path / f"s{seed}.safetensors")))
+    out = tmp_path / "swa.safetensors"
+    assert swa_main(["--checkpoints", *paths, "--data", str(tiny_data), "--frames", "2", "--out", str(out)]) == 0
+    assert "mean of 2 snapshots" in capsys.readouterr().out
+    a, b, m = load_checkpoint(paths[0]), load_checkpoint(paths[1]), load_checkpoint(out)
+    w = "backbone.conv_input.0.weight"
+    assert torch.allclose(m.state_dict()[w], (a.state_dict()[w] + b.state_dict()[w]) / 2, atol=1e-6)
+    with safe_open(str(out), "pt") as f:
+        assert f.metadata()["swa"] == "s0, s1"
+    for argv, msg in (
+        (["--checkpoints", paths[0], str(tmp_path / "missing.safetensors")], "no such checkpoint"),
+        (["--checkpoints", *paths, "--frames", "0"], "at least 1"),
+        (["--checkpoints", *paths, "--split", "nope"], "no split 'nope'"),
+    ):
+        assert swa_main([*argv, "--data", str(tiny_data), "--out", str(tmp_path / "x.safetensors")]) == 2
+        err = capsys.readouterr().err.strip()
+        assert msg in err and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "x.safetensors").exists()
