@@ -277,11 +277,11 @@ Two detectors trained by this project on its own simulated LiDAR ({state}), ship
 commands (`pop_rcnn_v_lite.safetensors`); pass `--checkpoint assets/models/voxel_rcnn_lite.safetensors` for the
 baseline. Each checkpoint is `safetensors` weights plus its detector config as JSON (strictly validated on load).
 
-| file | preset | parameters | size |
-|---|---|---:|---:|
+| file | preset | parameters | size | SHA-256 |
+|---|---|---:|---:|---|
 """ + "\n".join(
         f"| `{k}.safetensors` | `{k}` | {_parameters(ckpts[k]):,} | "
-        f"{ckpts[k].stat().st_size / 1e6:.1f} MB |"
+        f"{ckpts[k].stat().st_size / 1e6:.1f} MB | `{sha256(args.out / f'{k}.safetensors')}` |"
         for k in PRESETS
     ) + f"""
 
@@ -384,6 +384,14 @@ threads, this project's 2-core machine; seconds):
         f.write(card)
     print(f"wrote {args.out / 'README.md'} and the checkpoints of iteration {iteration}")
     return 0
+
+
+def sha256(path: Path) -> str:
+    """Hex SHA-256 of a file (the card names the exact files it describes; ``tests/test_demo_models.py`` checks)."""
+    import hashlib
+
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 def _parameters(ckpt: Path) -> int:
