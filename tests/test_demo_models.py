@@ -36,7 +36,7 @@ def test_model_card_names_the_shipped_files() -> None:
         digest = hashlib.sha256(weights.read_bytes()).hexdigest()
         row = next((ln for ln in card.splitlines() if ln.startswith(f"| `{name}.safetensors` |")), None)
         assert row is not None, f"the model card has no row for {name}"
-        assert f"`{digest}`" in row, f"assets/models/README.md describes another {name}.safetensors than the shipped one"
+        assert f"`{digest}`" in row, f"the model card describes another {name}.safetensors than the shipped one"
     for png in re.findall(r"!\[[^\]]*\]\(([^)]+\.png)\)", card):
         assert (MODELS / png).read_bytes()[:4] == b"\x89PNG", png
     for section in ("## Data", "## Training", "## Accuracy on the validation set", "CPU inference time per frame"):
