@@ -51,5 +51,6 @@ else
   for name in "${presets[@]}"; do train_one "$name"; done
 fi
 
-# 3. evaluation on the validation set, the model card and the export into assets/models/ (scripts/model_card.py).
+# 3. export (SWA of the snapshots from half the schedule on, precise BN), evaluation on the validation set, the model
+#    card, all into assets/models/ (scripts/model_card.py).
 $py scripts/model_card.py --work "$work"
