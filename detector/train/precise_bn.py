@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
+from typing import Any
 
 import torch
 from torch import nn
@@ -84,30 +85,46 @@ def frame_batches(
     return batches()
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point; returns the exit status."""
-    p = ArgumentParser(prog="python -m detector.train.precise_bn", description=__doc__.split("\n\n")[0])
-    p.add_argument("--checkpoint", required=True, help="input .safetensors checkpoint")
+def add_bn_arguments(p: ArgumentParser, out_help: str) -> None:
+    """The options of a command that recomputes BatchNorm statistics: frames to use, output, device."""
     p.add_argument("--data", required=True, help="KITTI-layout dataset root (frames the model was trained on)")
     p.add_argument("--split", default="train", help="ImageSets split to read frames from (default train)")
     p.add_argument("--frames", type=int, default=64, help="frames to average over (default 64)")
     p.add_argument("--batch-size", type=int, default=2, help="frames per batch, as in training (default 2)")
-    p.add_argument("--out", required=True, help="output .safetensors checkpoint (may equal --checkpoint)")
+    p.add_argument("--out", required=True, help=out_help)
     p.add_argument("--device", default="cpu")
+
+
+def open_bn_frames(args: Any) -> Iterator[PointBatch]:
+    """Check the options of :func:`add_bn_arguments` and open the frames (before any checkpoint is read)."""
+    if args.frames < 1 or args.batch_size < 1:
+        raise UsageError("--frames and --batch-size must be at least 1")
+    if not str(args.out).endswith(".safetensors"):
+        raise UsageError(f"{args.out}: --out must end in .safetensors")
+    return frame_batches(args.data, args.split, args.frames, args.batch_size, args.device)
+
+
+def recompute_bn(model: nn.Module, batches: Iterable[PointBatch], args: Any) -> int:
+    """:func:`update_bn_stats` with a progress bar; a split without frames is a usage error."""
+    n = update_bn_stats(model, batches, progress=True)
+    if n == 0:
+        raise UsageError(f"{args.data}: split {args.split!r} has no frames")
+    return n
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the exit status."""
+    p = ArgumentParser(prog="python -m detector.train.precise_bn", description=__doc__.split("\n\n")[0])
+    p.add_argument("--checkpoint", required=True, help="input .safetensors checkpoint")
+    add_bn_arguments(p, "output .safetensors checkpoint (may equal --checkpoint)")
     args = parse(p, argv)
 
     def body() -> int:
         from detector.checkpoint import load_checkpoint, save_checkpoint
 
-        if args.frames < 1 or args.batch_size < 1:
-            raise UsageError("--frames and --batch-size must be at least 1")
-        if not str(args.out).endswith(".safetensors"):
-            raise UsageError(f"{args.out}: --out must end in .safetensors")
+        batches = open_bn_frames(args)
         model = load_checkpoint(args.checkpoint, device=args.device)
-        n = update_bn_stats(model, frame_batches(args.data, args.split, args.frames, args.batch_size, args.device),
-                            progress=True)  # fmt: skip
-        if n == 0:
-            raise UsageError(f"{args.data}: split {args.split!r} has no frames")
+        n = recompute_bn(model, batches, args)
         save_checkpoint(model.eval(), args.out)
         print(f"wrote {args.out} (BatchNorm statistics of {n} batches of {args.batch_size} frames)")
         return 0

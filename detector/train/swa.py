@@ -25,6 +25,7 @@ from pathlib import Path
 from torch.optim.swa_utils import AveragedModel
 
 from detector.cli import ArgumentParser, UsageError, parse, run_guarded
+from detector.train.precise_bn import add_bn_arguments, open_bn_frames, recompute_bn
 
 __all__ = ["average_checkpoints", "main"]
 
@@ -62,26 +63,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the exit status."""
     p = ArgumentParser(prog="python -m detector.train.swa", description=__doc__.split("\n\n")[0])
     p.add_argument("--checkpoints", nargs="+", required=True, help="snapshots of one run (.safetensors)")
-    p.add_argument("--data", required=True, help="KITTI-layout dataset root for precise BN (the training frames)")
-    p.add_argument("--split", default="train", help="ImageSets split of the precise-BN frames (default train)")
-    p.add_argument("--frames", type=int, default=64, help="frames of precise BN (default 64)")
-    p.add_argument("--batch-size", type=int, default=2, help="frames per precise-BN batch, as in training (default 2)")
-    p.add_argument("--out", required=True, help="output .safetensors checkpoint")
-    p.add_argument("--device", default="cpu")
+    add_bn_arguments(p, "output .safetensors checkpoint")
     args = parse(p, argv)
 
     def body() -> int:
         from detector.checkpoint import save_checkpoint
-        from detector.train.precise_bn import frame_batches, update_bn_stats
 
-        if args.frames < 1 or args.batch_size < 1:
-            raise UsageError("--frames and --batch-size must be at least 1")
-        if not str(args.out).endswith(".safetensors"):
-            raise UsageError(f"{args.out}: --out must end in .safetensors")
-        batches = frame_batches(args.data, args.split, args.frames, args.batch_size, args.device)
+        batches = open_bn_frames(args)
         model = average_checkpoints(args.checkpoints, args.device)
-        if update_bn_stats(model, batches, progress=True) == 0:
-            raise UsageError(f"{args.data}: split {args.split!r} has no frames")
+        recompute_bn(model, batches, args)
         averaged = ", ".join(Path(c).stem for c in args.checkpoints)
         save_checkpoint(model.eval(), args.out, extra={"swa": averaged, "precise_bn_frames": str(args.frames)})
         print(f"wrote {args.out} (mean of {len(args.checkpoints)} snapshots: {averaged}; BatchNorm statistics of "
