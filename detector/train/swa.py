@@ -21,16 +21,20 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from torch.optim.swa_utils import AveragedModel
 
 from detector.cli import ArgumentParser, UsageError, parse, run_guarded
 from detector.train.precise_bn import add_bn_arguments, open_bn_frames, recompute_bn
 
+if TYPE_CHECKING:
+    from detector.model import PopRcnn
+
 __all__ = ["average_checkpoints", "main"]
 
 
-def average_checkpoints(paths: Sequence[str | Path], device: str = "cpu"):
+def average_checkpoints(paths: Sequence[str | Path], device: str = "cpu") -> PopRcnn:
     """The model whose parameters are the mean of the checkpoints' (same detector config required).
 
     The BatchNorm statistics are the first checkpoint's, which do not fit the averaged weights: recompute them
