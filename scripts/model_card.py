@@ -325,9 +325,10 @@ flip, rotation ±{np.degrees(tc['augment']['rotation']):.0f}°, scaling {tc['aug
 ![training curves](training_curves.png)
 
 """ + swa_text + (
-        f"""Before export, each model's BatchNorm statistics are recomputed with its final weights on the first
-{args.precise_bn} training frames (precise BN: `python -m detector.train.precise_bn --checkpoint RUN/{tag}.safetensors
---data WORK/sim_train --frames {args.precise_bn} --out OUT.safetensors`; the weights are unchanged). Mid-schedule, the
+        f"""Before export, each model's BatchNorm statistics are recomputed with its exported weights on the first
+{args.precise_bn} training frames (precise BN; `detector.train.swa` does it for an average, and for a snapshot alone
+`python -m detector.train.precise_bn --checkpoint RUN/{tag}.safetensors --data WORK/sim_train --frames {args.precise_bn}
+--out OUT.safetensors`; the weights are unchanged). Mid-schedule, the
 moving averages that BatchNorm keeps lag the weights badly enough to break the eval-mode network; see
 `detector/train/precise_bn.py` for the measurement.
 """
