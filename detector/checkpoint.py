@@ -3,7 +3,8 @@
 ``save_checkpoint(model, "run/model.safetensors")`` writes ``model.safetensors`` (weights, with the config JSON also in
 its metadata) and ``model.json`` (the config, readable) atomically. ``load_checkpoint`` rebuilds the model from the
 config and loads the weights strictly: a tensor missing, unexpected or of another shape stops loading with a one-line
-:class:`CheckpointError` naming the first such tensor. Weights never go through pickle (no ``torch.load``).
+:class:`CheckpointError` naming the first such tensor. Weights never go through pickle (no ``torch.load``; OpenPCDet
+``.pth`` files are read by :mod:`detector.interop.openpcdet` with ``weights_only=True``).
 """
 
 from __future__ import annotations
@@ -49,6 +50,9 @@ def save_checkpoint(model: PopRcnn, path: str | os.PathLike[str], extra: dict[st
     tmp_path = weights.with_name(f".{weights.name}.partial")
     try:
         save_file(state, str(tmp_path), metadata=meta)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp_path, 0o666 & ~umask)  # the usual permissions, like every other output (not 0600)
         os.replace(tmp_path, weights)
     finally:
         if tmp_path.exists():

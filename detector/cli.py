@@ -8,7 +8,7 @@ from collections.abc import Callable, Sequence
 
 from detector.data.io import DataError
 
-__all__ = ["ArgumentParser", "UsageError", "run_guarded"]
+__all__ = ["ArgumentParser", "UsageError", "add_openpcdet_arguments", "run_guarded"]
 
 EXIT_BAD_INPUT = 2
 
@@ -22,6 +22,21 @@ class ArgumentParser(argparse.ArgumentParser):
 
     def error(self, message: str) -> None:  # type: ignore[override]
         self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def add_openpcdet_arguments(p: argparse.ArgumentParser) -> None:
+    """``--openpcdet-cfg`` and ``--cfg-root``: what a ``--checkpoint`` of OpenPCDet (``.pth``) needs."""
+    p.add_argument(
+        "--openpcdet-cfg",
+        metavar="MODEL.yaml",
+        help="the OpenPCDet model yaml of a .pth --checkpoint (default: the .yaml of the same name beside it)",
+    )
+    p.add_argument(
+        "--cfg-root",
+        metavar="TOOLS_DIR",
+        help="OpenPCDet's tools/ folder, against which the yaml's _BASE_CONFIG_ is resolved "
+        "(default: the yaml's folder and its parents, then beside the yaml)",
+    )
 
 
 def run_guarded(prog: str, body: Callable[[], int | None]) -> int:

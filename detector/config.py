@@ -38,6 +38,7 @@ __all__ = [
     "Backbone3dConfig",
     "BevConfig",
     "ConfigError",
+    "DataConfig",
     "DensityConfig",
     "DetectorConfig",
     "NmsConfig",
@@ -58,6 +59,16 @@ SOURCE_STRIDE = {"x_conv1": 1, "x_conv2": 2, "x_conv3": 4, "x_conv4": 8, "bev": 
 
 class ConfigError(ValueError):
     """A config dictionary that does not match the dataclasses (unknown key, wrong type, bad value)."""
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """What the frame pipeline does to a frame's points before the detector sees them."""
+
+    fov_points_only: bool = False
+    """Keep only points whose projection through the calibration's ``P2`` falls inside the camera image, in front
+    of the camera (OpenPCDet's ``FOV_POINTS_ONLY``, its exact rule: :func:`detector.data.fov.fov_mask`). Needs the
+    frame's calibration; a frame without one is run on all its points, with a warning."""
 
 
 @dataclass(frozen=True)
@@ -278,6 +289,8 @@ class DetectorConfig:
     """Preset name (informational)."""
     class_names: tuple[str, ...] = ("Car", "Pedestrian", "Cyclist")
     """Detected classes; label k (1-based) is ``class_names[k - 1]``."""
+    data: DataConfig = DataConfig()
+    """Frame pipeline before voxelisation (camera-FOV crop)."""
     voxel: VoxelConfig = field(default_factory=VoxelConfig)
     """Voxelisation (DETECTOR.md §1.1)."""
     backbone: Backbone3dConfig = Backbone3dConfig()

@@ -30,7 +30,7 @@ from detector.train.losses import rcnn_losses, rpn_losses
 from detector.train.targets import RoiTargets, assign_anchor_targets, sample_rois
 from detector.voxelize import voxelize
 
-__all__ = ["PopRcnn", "load_model"]
+__all__ = ["OPENPCDET_SUFFIXES", "PopRcnn", "conv_out_depth", "load_model"]
 
 
 class PopRcnn(nn.Module):
@@ -40,7 +40,7 @@ class PopRcnn(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.backbone = SparseBackbone3d(cfg.backbone, in_channels=4)
-        z_out = _conv_out_depth(cfg.voxel.spatial_shape[0] + 1)
+        z_out = conv_out_depth(cfg.voxel.spatial_shape[0] + 1)
         if z_out < 1:
             raise ConfigError(
                 f"voxel grid has {cfg.voxel.spatial_shape[0]} z cells: VoxelBackBone8x needs at least 23 (4 m at 0.1 m)"
@@ -217,7 +217,7 @@ class PopRcnn(nn.Module):
         return {name: sum(p.numel() for p in m.parameters()) for name, m in self.named_children()}
 
 
-def _conv_out_depth(nz: int) -> int:
+def conv_out_depth(nz: int) -> int:
     """z cells after VoxelBackBone8x: three k3 convs (pad 1, 1, 0) with stride 2, then k3 s2 p0 (conv_out)."""
     for pad in (1, 1, 0):
         nz = (nz + 2 * pad - 3) // 2 + 1
@@ -242,16 +242,34 @@ class _Timer:
         self.store[name] = time.perf_counter() - t0
 
 
-def load_model(preset_or_checkpoint: str | Path | DetectorConfig, *, device: str | torch.device = "cpu") -> PopRcnn:
-    """A model in eval mode from a preset name, a :class:`DetectorConfig`, or a checkpoint path (``.safetensors``).
+OPENPCDET_SUFFIXES = (".pth", ".pt", ".ckpt")
+"""File endings read as OpenPCDet checkpoints (with their model yaml) rather than as our ``.safetensors``."""
 
-    A preset gives untrained weights; checkpoints are loaded with :func:`detector.checkpoint.load_checkpoint`.
+
+def load_model(
+    preset_or_checkpoint: str | Path | DetectorConfig,
+    *,
+    device: str | torch.device = "cpu",
+    openpcdet_cfg: str | Path | None = None,
+    cfg_root: str | Path | None = None,
+) -> PopRcnn:
+    """A model in eval mode from a preset name, a :class:`DetectorConfig`, or a checkpoint path.
+
+    A preset gives untrained weights; ``.safetensors`` checkpoints are loaded with
+    :func:`detector.checkpoint.load_checkpoint`; an OpenPCDet checkpoint (``.pth``) is converted on the fly with its
+    model yaml ``openpcdet_cfg`` (default: the ``.yaml`` of the same stem beside it; ``cfg_root``: OpenPCDet's
+    ``tools/`` folder for its ``_BASE_CONFIG_``), see :mod:`detector.interop.openpcdet`.
     """
     if isinstance(preset_or_checkpoint, DetectorConfig):
         model = PopRcnn(preset_or_checkpoint)
     else:
         name = str(preset_or_checkpoint)
-        if name.endswith((".safetensors", ".json")) or Path(name).exists():
+        if name.lower().endswith(OPENPCDET_SUFFIXES) or openpcdet_cfg is not None:
+            # detector.interop builds on this module: imported when first needed
+            from detector.interop.openpcdet import load_openpcdet
+
+            model, _ = load_openpcdet(name, openpcdet_cfg, cfg_root=cfg_root)
+        elif name.endswith((".safetensors", ".json")) or Path(name).exists():
             from detector.checkpoint import load_checkpoint
 
             model = load_checkpoint(name)

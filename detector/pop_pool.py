@@ -178,7 +178,10 @@ class RoiGridPyramidPool(nn.Module):
             sources = tuple(by_source) if cfg.mode == "pyramid" else (lv.source,)
             mods = nn.ModuleDict()
             for s in sources:
-                scfg = by_source[s]
+                # A level pools its own source with its own radius/range/MLP, also when another level pools the same
+                # source (Voxel R-CNN's 3-class config pools x_conv3 and x_conv4 at two radii each); only the pyramid
+                # mode, where every level pools every source, takes each source's settings from its own level.
+                scfg = by_source[s] if cfg.mode == "pyramid" else lv
                 if s == "bev":
                     mods[s] = BevBilinearPool(scfg, source_channels["bev"], voxel_size, bev_stride)
                 else:

@@ -25,13 +25,12 @@ def make_anchors(cfg: RpnConfig, voxel: VoxelConfig, stride: int = 8, device: to
     """All anchors, (H, W, A, 7) with A = classes × rotations in (class, rotation) order.
 
     Anchor centres span the range with the outer anchors on its borders (``align_center`` False):
-    x = x_min + i·(x_max − x_min)/(W − 1); z = bottom_z + h/2.
+    x = x_min + i·(x_max − x_min)/(W − 1) (OpenPCDet's float ``arange``); z = bottom_z + h/2.
     """
     gx, gy, _ = voxel.grid_size
     w, h = gx // stride, gy // stride
     r = voxel.point_cloud_range
-    xs = torch.linspace(r[0], r[3], w, device=device) if w > 1 else torch.tensor([r[0]], device=device)
-    ys = torch.linspace(r[1], r[4], h, device=device) if h > 1 else torch.tensor([r[1]], device=device)
+    xs, ys = _centres(r[0], r[3], w, device), _centres(r[1], r[4], h, device)
     per_class = []
     for a in cfg.anchors:
         rots = torch.tensor(a.rotations, device=device)
@@ -44,6 +43,14 @@ def make_anchors(cfg: RpnConfig, voxel: VoxelConfig, stride: int = 8, device: to
         anc[..., 6] = rots
         per_class.append(anc)
     return torch.cat(per_class, dim=2)
+
+
+def _centres(lo: float, hi: float, n: int, device: torch.device | None) -> Tensor:
+    """``n`` anchor centres from ``lo`` to ``hi`` as OpenPCDet computes them: float32 ``arange`` with the float step
+    ``(hi − lo) / (n − 1)`` (``linspace`` differs from it by up to 7.6e-6 m on the KITTI grid)."""
+    if n <= 1:
+        return torch.tensor([lo], device=device)
+    return torch.arange(lo, hi + 1e-5, step=(hi - lo) / (n - 1), dtype=torch.float32, device=device)[:n]
 
 
 class AnchorHead(nn.Module):

@@ -1,5 +1,8 @@
 """``python -m detector.summary --preset NAME``: parameters per module and in total, and the config.
 
+Also for a checkpoint: ``--checkpoint model.safetensors``, or an OpenPCDet one with ``--checkpoint ckpt.pth
+--openpcdet-cfg MODEL.yaml`` (the imported architecture).
+
 Reference counts (`../shared/reference/DETECTOR.md` §2.4, §5.1): Voxel-RCNN (Car) 7.59 M (``voxel_rcnn_car``);
 POP-Fuse with 32-channel inputs 22.48 M for L = 4 (``pop_rcnn_v``) and 16.20 M for L = 3 (``pop_rcnn_v_release``).
 """
@@ -10,8 +13,11 @@ from collections.abc import Sequence
 
 from torch import nn
 
-from detector.cli import ArgumentParser, UsageError, parse, run_guarded
+from detector.checkpoint import read_checkpoint_config
+from detector.cli import ArgumentParser, UsageError, add_openpcdet_arguments, parse, run_guarded
 from detector.config import PRESETS, ConfigError, preset
+from detector.interop.openpcdet import SPCONV_LAYOUTS, load_openpcdet
+from detector.model import OPENPCDET_SUFFIXES, PopRcnn
 
 __all__ = ["main", "parameter_table"]
 
@@ -43,25 +49,38 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the exit status."""
     parser = ArgumentParser(prog="python -m detector.summary", description="Parameters of a detector preset.")
     parser.add_argument("--preset", default="pop_rcnn_v", help=f"one of: {', '.join(PRESETS)}")
-    parser.add_argument("--checkpoint", help="a .safetensors checkpoint instead of a preset")
+    parser.add_argument(
+        "--checkpoint", help="a .safetensors checkpoint, or an OpenPCDet .pth with --openpcdet-cfg, instead of a preset"
+    )
+    add_openpcdet_arguments(parser)
     parser.add_argument("--depth", type=int, default=1, help="module nesting shown (default 1)")
     parser.add_argument("--config", action="store_true", help="also print the full config")
     args = parse(parser, argv)
 
     def body() -> int:
-        from detector.model import PopRcnn
-
-        if args.checkpoint:
-            from detector.checkpoint import read_checkpoint_config
-
-            cfg = read_checkpoint_config(args.checkpoint)
+        notes: list[str] = []
+        if args.checkpoint and (args.checkpoint.lower().endswith(OPENPCDET_SUFFIXES) or args.openpcdet_cfg):
+            model, conv = load_openpcdet(args.checkpoint, args.openpcdet_cfg, cfg_root=args.cfg_root)
+            cfg = model.cfg
+            notes = [
+                f"imported from OpenPCDet {args.checkpoint} with {conv.yaml_path} "
+                f"(sparse-conv weights in the {SPCONV_LAYOUTS[conv.spconv_layout]} layout)",
+                *conv.notes,
+            ]
+        elif args.openpcdet_cfg or args.cfg_root:
+            raise UsageError("--openpcdet-cfg/--cfg-root need an OpenPCDet --checkpoint (.pth)")
         else:
-            try:
-                cfg = preset(args.preset)
-            except ConfigError as e:
-                raise UsageError(str(e)) from None
-        model = PopRcnn(cfg)
+            if args.checkpoint:
+                cfg = read_checkpoint_config(args.checkpoint)
+            else:
+                try:
+                    cfg = preset(args.preset)
+                except ConfigError as e:
+                    raise UsageError(str(e)) from None
+            model = PopRcnn(cfg)
         print(f"{cfg.name}: {', '.join(cfg.class_names)}")
+        for note in notes:
+            print(f"  {note}")
         for name, n in parameter_table(model, args.depth):
             print(f"  {name:<40} {n:>12,d}  {n / 1e6:8.3f} M")
         if args.config:

@@ -373,12 +373,13 @@ def test_cli_detector_path_adds_dadcs_columns(tmp_path: Path, monkeypatch: pytes
     import torch
 
     import workbench.inspect
+    from detector.config import DataConfig
 
     make_split(tmp_path)
     boxes = torch.tensor([box(25, 15), box(10.2, 0)], dtype=torch.float32)
 
     class FakeModel:
-        cfg = types.SimpleNamespace(class_names=("Car", "Pedestrian", "Cyclist"))
+        cfg = types.SimpleNamespace(class_names=("Car", "Pedestrian", "Cyclist"), data=DataConfig())
 
         def detect(self, points: np.ndarray, *, trace: bool = False) -> types.SimpleNamespace:
             assert trace

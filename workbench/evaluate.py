@@ -34,7 +34,8 @@ import numpy as np
 import torch
 
 from detector.boxes import boxes_lidar_to_camera, corners
-from detector.cli import ArgumentParser, UsageError, parse, run_guarded
+from detector.cli import ArgumentParser, UsageError, add_openpcdet_arguments, parse, run_guarded
+from detector.data.fov import model_points
 from detector.data.io import Calibration, KittiObject, LabelError, atomic_write, read_label, write_label
 from detector.data.kitti import KittiDataset, KittiFrame
 from workbench.analysis.matching import EvalInputs, FrameRecord, build_inputs
@@ -419,8 +420,12 @@ def add_data_arguments(p: ArgumentParser) -> None:
     p.add_argument("--split", default="val", help="ImageSets split name, or 'all' (default: val)")
     src = p.add_mutually_exclusive_group()
     src.add_argument("--predictions", help="folder of KITTI result files <id>.txt (16 fields, score last)")
-    src.add_argument("--checkpoint", help="run the detector from this checkpoint (default: the demo model)")
+    src.add_argument(
+        "--checkpoint",
+        help="run the detector from this checkpoint: .safetensors, or an OpenPCDet .pth (default: the demo model)",
+    )
     src.add_argument("--preset", help="run the detector with a named preset (untrained weights)")
+    add_openpcdet_arguments(p)
     p.add_argument("--device", default="cpu", help="device for the detector (cpu or cuda)")
 
 
@@ -518,7 +523,7 @@ def _run_detector(args: Any, dataset: KittiDataset, ids: Sequence[str], pred_dir
     rank = int(os.environ.get("RANK", "0"))
     if world > 1 and not torch.distributed.is_initialized():
         torch.distributed.init_process_group("gloo")
-    model, warning = resolve_model(args.checkpoint, args.preset, args.device)
+    model, warning = resolve_model(args.checkpoint, args.preset, args.device, args.openpcdet_cfg, args.cfg_root)
     if warning and rank == 0:
         print(f"{PROG}: warning: {warning}", file=sys.stderr)
     names = model.cfg.class_names
@@ -527,7 +532,7 @@ def _run_detector(args: Any, dataset: KittiDataset, ids: Sequence[str], pred_dir
     def predict(frame: Any) -> list[KittiObject]:
         if frame.calib is None:
             raise LabelError(f"frame {frame.frame_id}: no calibration file; predictions need one for the 2D box")
-        det = model.detect(frame.points).detections
+        det = model.detect(model_points(frame.points, frame.calib, frame.files.points, model.cfg.data)[0]).detections
         labels = [names[int(k) - 1] for k in det.labels.tolist()]
         return detections_to_kitti(det.boxes.cpu().numpy(), det.scores.cpu().numpy(), labels, frame.calib)
 

@@ -41,6 +41,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from detector.cli import ArgumentParser, UsageError, parse, run_guarded
+from detector.data.fov import model_points
 from detector.data.io import KittiObject, LabelError, atomic_write
 from detector.data.kitti import KittiDataset, KittiFrame, labels_to_lidar
 from workbench.analysis.false_positives import (
@@ -99,7 +100,7 @@ def _run_model(
 
     if args.checkpoint is None and args.preset is None and not DEMO_CHECKPOINT.is_file():
         raise UsageError("give --predictions, --checkpoint or --preset (there is no demo model in assets/models yet)")
-    model, warning = resolve_model(args.checkpoint, args.preset, args.device)
+    model, warning = resolve_model(args.checkpoint, args.preset, args.device, args.openpcdet_cfg, args.cfg_root)
     if warning:
         print(f"{PROG}: warning: {warning}", file=sys.stderr)
     names = model.cfg.class_names
@@ -108,7 +109,7 @@ def _run_model(
     def predict(frame: KittiFrame) -> list[KittiObject]:
         if frame.calib is None:
             raise LabelError(f"frame {frame.frame_id}: no calibration file")
-        out = model.detect(frame.points, trace=True)
+        out = model.detect(model_points(frame.points, frame.calib, frame.files.points, model.cfg.data)[0], trace=True)
         det = out.detections
         if out.trace is not None:
             d = out.trace.density

@@ -33,7 +33,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from detector.cli import ArgumentParser, UsageError, parse, run_guarded
+from detector.cli import ArgumentParser, UsageError, add_openpcdet_arguments, parse, run_guarded
+from detector.data.fov import model_points
 from detector.data.io import read_calib, read_label, read_points
 from detector.data.kitti import KittiDataset, find_frame_files, labels_to_lidar
 
@@ -118,16 +119,33 @@ def resolve_frames(
     return out
 
 
-def resolve_model(checkpoint: str | None, preset_name: str | None, device: str):
+def resolve_model(
+    checkpoint: str | None,
+    preset_name: str | None,
+    device: str,
+    openpcdet_cfg: str | None = None,
+    cfg_root: str | None = None,
+):
     """The model to run, and a warning text when its weights are untrained (None otherwise).
 
     ``checkpoint`` alone: the checkpoint's own config; with ``preset_name`` too: that preset's architecture, which the
-    weights must fit exactly.
+    weights must fit exactly. An OpenPCDet checkpoint (``.pth``, or any file with ``openpcdet_cfg``) is converted with
+    its model yaml (:mod:`detector.interop.openpcdet`).
     """
     from detector.checkpoint import load_checkpoint, read_checkpoint_config
     from detector.config import ConfigError, preset
-    from detector.model import load_model
+    from detector.interop.openpcdet import load_openpcdet
+    from detector.model import OPENPCDET_SUFFIXES, load_model
 
+    if (openpcdet_cfg or cfg_root) and not checkpoint:
+        raise UsageError("--openpcdet-cfg/--cfg-root need an OpenPCDet --checkpoint (.pth)")
+    if checkpoint and (checkpoint.lower().endswith(OPENPCDET_SUFFIXES) or openpcdet_cfg):
+        if preset_name:
+            raise UsageError("--preset cannot be combined with an OpenPCDet checkpoint: its yaml is the architecture")
+        model, _ = load_openpcdet(checkpoint, openpcdet_cfg, cfg_root=cfg_root, device=device)
+        return model, None
+    if cfg_root:
+        raise UsageError("--cfg-root is for an OpenPCDet checkpoint (.pth) and its yaml")
     if checkpoint:
         if preset_name:  # load the weights into that preset's architecture: a mismatch names the first bad tensor
             try:
@@ -283,8 +301,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--ids", nargs="+", help="frame ids of a dataset root or folder")
     p.add_argument("--max-frames", type=int, default=None, help="inspect at most this many frames")
-    p.add_argument("--checkpoint", help="a .safetensors checkpoint (default: the demo model in assets/models)")
+    p.add_argument(
+        "--checkpoint",
+        help="a .safetensors checkpoint, or an OpenPCDet .pth with --openpcdet-cfg (default: the demo model)",
+    )
     p.add_argument("--preset", help="a preset: untrained weights, or with --checkpoint the architecture to load into")
+    add_openpcdet_arguments(p)
     out = p.add_mutually_exclusive_group()
     out.add_argument("--rerun-save", metavar="OUT.rrd", help="write a recording (default: <frame>.rrd here)")
     out.add_argument("--rerun-spawn", action="store_true", help="stream to a native viewer started on a free port")
@@ -346,7 +368,7 @@ def _run(args: argparse.Namespace) -> int:
         if fr.calib is not None:
             read_calib(fr.calib)
         del cloud
-    model, warning = resolve_model(args.checkpoint, args.preset, args.device)
+    model, warning = resolve_model(args.checkpoint, args.preset, args.device, args.openpcdet_cfg, args.cfg_root)
     if warning:
         print(f"WARNING: {warning}", file=sys.stderr)
     class_names = model.cfg.class_names
@@ -378,7 +400,11 @@ def _run(args: argparse.Namespace) -> int:
         bar = tqdm(frames, desc="inspect", unit="frame", disable=len(frames) < 2)
         for i, fr in enumerate(bar):
             cloud = read_points(fr.points)
-            out = model.detect(cloud.points, trace=True)
+            calib = read_calib(fr.calib) if fr.calib is not None else None
+            points, note = model_points(cloud.points, calib, fr.points, model.cfg.data)
+            if note:
+                print(f"note: {note}", file=sys.stderr)
+            out = model.detect(points, trace=True)
             assert out.trace is not None
             labels = frame_labels(fr, out.detections, class_names)
             log_trace(
@@ -395,7 +421,10 @@ def _run(args: argparse.Namespace) -> int:
                 title=f"{fr.name} — {model.cfg.name}",
             )
             total = sum(out.trace.timings.values())
-            msg = f"{fr.name}: {len(cloud):,} points, {len(out.detections)} detections, {total:.2f} s"
+            msg = f"{fr.name}: {len(cloud):,} points"
+            if len(points) != len(cloud):
+                msg += f" ({len(points):,} in the camera field of view)"
+            msg += f", {len(out.detections)} detections, {total:.2f} s"
             if labels is not None and labels.pred_status is not None:
                 msg += f", TP {int((labels.pred_status >= 0).sum())} / FP {int((labels.pred_status < 0).sum())}"
                 msg += f" / FN {int((labels.gt_status == -1).sum())}"

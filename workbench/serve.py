@@ -16,7 +16,7 @@ import sys
 import threading
 from collections.abc import Sequence
 
-from detector.cli import ArgumentParser, UsageError, parse, run_guarded
+from detector.cli import ArgumentParser, UsageError, add_openpcdet_arguments, parse, run_guarded
 
 __all__ = ["build_parser", "main"]
 
@@ -27,8 +27,12 @@ def build_parser() -> argparse.ArgumentParser:
     """The command-line interface."""
     p = ArgumentParser(prog=PROG, description="Serve the POP-RCNN workbench (viser) in the browser.")
     p.add_argument("frame", help="point file, folder of point files, or KITTI dataset root")
-    p.add_argument("--checkpoint", help="a .safetensors checkpoint (default: the demo model in assets/models)")
+    p.add_argument(
+        "--checkpoint",
+        help="a .safetensors checkpoint, or an OpenPCDet .pth with --openpcdet-cfg (default: the demo model)",
+    )
     p.add_argument("--preset", help="a preset: untrained weights, or with --checkpoint the architecture to load into")
+    add_openpcdet_arguments(p)
     p.add_argument("--predictions", help="folder of KITTI result files <id>.txt for the false-positive browser")
     p.add_argument("--split", default="val", help="ImageSets split of a dataset root (default val; all = every frame)")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
@@ -68,6 +72,8 @@ def _run(args: argparse.Namespace, stop: threading.Event | None) -> int:
             args.frame,
             checkpoint=args.checkpoint,
             preset=args.preset,
+            openpcdet_cfg=args.openpcdet_cfg,
+            cfg_root=args.cfg_root,
             predictions=args.predictions,
             host=args.host,
             port=port,

@@ -541,6 +541,8 @@ def serve(
     *,
     checkpoint: str | None = None,
     preset: str | None = None,
+    openpcdet_cfg: str | None = None,
+    cfg_root: str | None = None,
     predictions: str | None = None,
     host: str = "127.0.0.1",
     port: int | None = None,
@@ -556,6 +558,8 @@ def serve(
             with its trace), or ready :class:`ViewFrame` objects (then ``class_names`` is required).
         checkpoint: model checkpoint (see :func:`workbench.inspect.resolve_model`).
         preset: preset name (untrained weights), or with ``checkpoint`` the architecture to load into.
+        openpcdet_cfg: the model yaml of an OpenPCDet ``checkpoint`` (``.pth``).
+        cfg_root: OpenPCDet's ``tools/`` folder for that yaml's ``_BASE_CONFIG_``.
         predictions: folder of KITTI result files ``<id>.txt``: their false positives (against the frames' labels)
             feed the FP browser.
         host: address to bind (127.0.0.1 by default).
@@ -567,7 +571,8 @@ def serve(
     """
     from functools import lru_cache
 
-    from detector.data.io import read_points
+    from detector.data.fov import model_points
+    from detector.data.io import read_calib, read_points
     from workbench.inspect import frame_labels, resolve_frames, resolve_model
 
     if not isinstance(target, str):
@@ -584,7 +589,7 @@ def serve(
             max_points=max_points,
         )
     inputs = resolve_frames(target, labels=None, calib=None, split=split, ids=None)
-    model, warning = resolve_model(checkpoint, preset, device)
+    model, warning = resolve_model(checkpoint, preset, device, openpcdet_cfg, cfg_root)
     if warning:
         print(f"WARNING: {warning}", file=sys.stderr)
     names = model.cfg.class_names
@@ -592,7 +597,11 @@ def serve(
     @lru_cache(maxsize=4)
     def load(i: int) -> ViewFrame:
         fr = inputs[i]
-        out = model.detect(read_points(fr.points).points, trace=True)
+        calib = read_calib(fr.calib) if fr.calib is not None else None
+        pts, note = model_points(read_points(fr.points).points, calib, fr.points, model.cfg.data)
+        if note:
+            print(f"note: {note}", file=sys.stderr)
+        out = model.detect(pts, trace=True)
         assert out.trace is not None
         return ViewFrame(fr.name, out.trace, frame_labels(fr, out.detections, names))
 

@@ -16,6 +16,7 @@ import torch
 from torch.utils.data import Dataset
 
 from detector.config import DetectorConfig
+from detector.data.fov import model_points
 from detector.data.kitti import KittiDataset
 from detector.stages import GroundTruth, PointBatch
 from detector.train.augment import AugmentConfig, GtDatabase, augment
@@ -65,7 +66,8 @@ class TrainDataset(Dataset):
     def __getitem__(self, index: int) -> Sample:
         fid = self.ds.ids[index]
         frame = self.ds.frame(fid)
-        pts = frame.points.astype(np.float32)
+        # the camera-FOV crop (cfg.data.fov_points_only) comes first, as in OpenPCDet's KittiDataset.__getitem__
+        pts = model_points(frame.points.astype(np.float32), frame.calib, frame.files.points, self.cfg.data)[0]
         gt = frame.gt()
         boxes = gt.boxes.astype(np.float32) if gt is not None else np.zeros((0, 7), np.float32)
         names = list(gt.names) if gt is not None else []

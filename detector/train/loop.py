@@ -337,6 +337,7 @@ def _save_state(model: PopRcnn, opt, sched, gen: torch.Generator, it: int, out: 
 
 def _validate(model: PopRcnn, data: str | os.PathLike[str], tc: TrainConfig, out: Path, it: int, dist: Dist) -> None:
     """KITTI 3D AP R40 (Moderate) per class on the first ``val_frames`` frames of the val split, logged to CSV."""
+    from detector.data.fov import model_points
     from detector.data.kitti import KittiDataset
 
     try:
@@ -356,7 +357,7 @@ def _validate(model: PopRcnn, data: str | os.PathLike[str], tc: TrainConfig, out
             fr = ds.frame(fid)
             if fr.calib is None or fr.objects is None:
                 continue
-            det = model.detect(fr.points).detections
+            det = model.detect(model_points(fr.points, fr.calib, fr.files.points, model.cfg.data)[0]).detections
             names = [model.cfg.class_names[int(k) - 1] for k in det.labels.tolist()]
             preds = detections_to_kitti(det.boxes.cpu().numpy(), det.scores.cpu().numpy(), names, fr.calib)
             records.append(FrameRecord(fid, fr.objects, preds, fr.calib))
