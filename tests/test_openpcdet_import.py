@@ -386,6 +386,27 @@ def test_voxel_rcnn_final_detections(full):
     assert_exact("pred_labels", det.labels, ref["pred_labels"])
 
 
+def test_short_proposal_lists_are_not_zero_padded(full, points):
+    """README §8 "zero-padded RoIs": when NMS keeps fewer than NMS_POST_MAXSIZE proposals, OpenPCDet pads them with
+    all-zero boxes and runs the head on those; we drop them, so the head sees only real proposals. On the fixture frame
+    both agree (100 of 100 slots filled); with NMS_PRE_MAXSIZE 60 fewer than 100 survive and the difference shows."""
+    from dataclasses import replace
+
+    from detector.config import NmsConfig
+    from detector.model import PopRcnn
+
+    base = full["model"]
+    cfg = replace(base.cfg, rpn=replace(base.cfg.rpn, nms_test=NmsConfig(60, 100, 0.7)))
+    model = PopRcnn(cfg).eval()
+    model.load_state_dict(base.state_dict())
+    tr = model.detect(points, trace=True).trace
+    kept = int(tr.proposals.mask.sum())
+    assert 0 < kept <= 60, f"{kept} proposals from 60 candidates"
+    assert tr.density.logits.shape[0] == kept, "the RoI head ran on padding"
+    assert (tr.proposals.rois[0, kept:] == 0).all(), "the unused slots of the padded (B, P, 7) array are zeros"
+    assert (tr.grid.rois[:, 3:6] > 0).all(), "a size-0 padding box reached RoI pooling"
+
+
 # ----------------------------------------------------------------------------------------------------------------------
 # 2. the narrow variants (spconv 1.x training checkpoint, bare state dict)
 # ----------------------------------------------------------------------------------------------------------------------
