@@ -184,48 +184,16 @@ def test_inspect_evaluate_fp_open_the_pth(tmp_path: Path) -> None:
     # FOV_POINTS_ONLY: 17,525 of the frame's 113,425 points are in the camera image (the fixture's own mask)
     assert "113,425 points (17,525 in the camera field of view)" in res.stdout
 
+    split_args = ["--data", str(SIM), "--split", "all", "--ids", "000000", "--no-figures", "--quiet"]
+    model_args = ["--checkpoint", str(CKPT), "--openpcdet-cfg", str(YAML)]
     ev = tmp_path / "eval"
-    res = _run(
-        "-m",
-        "workbench.evaluate",
-        "--data",
-        str(SIM),
-        "--split",
-        "all",
-        "--ids",
-        "000000",
-        "--checkpoint",
-        str(CKPT),
-        "--openpcdet-cfg",
-        str(YAML),
-        "--out",
-        str(ev),
-        "--no-figures",
-        "--quiet",
-    )
+    res = _run("-m", "workbench.evaluate", *split_args, *model_args, "--out", str(ev))
     assert res.returncode == 0, res.stderr
     pred = (ev / "predictions" / "000000.txt").read_text().splitlines()
     assert pred and all(line.split()[0] == "Car" for line in pred)
 
     fp = tmp_path / "fp"
-    res = _run(
-        "-m",
-        "workbench.fp",
-        "--data",
-        str(SIM),
-        "--split",
-        "all",
-        "--ids",
-        "000000",
-        "--checkpoint",
-        str(CKPT),
-        "--openpcdet-cfg",
-        str(YAML),
-        "--out",
-        str(fp),
-        "--no-figures",
-        "--quiet",
-    )
+    res = _run("-m", "workbench.fp", *split_args, *model_args, "--out", str(fp))
     assert res.returncode == 0, res.stderr
     assert (fp / "false_positives.csv").is_file() and (fp / "report.md").is_file()
 
