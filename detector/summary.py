@@ -13,7 +13,7 @@ from collections.abc import Sequence
 
 from torch import nn
 
-from detector.checkpoint import read_checkpoint_config
+from detector.checkpoint import load_checkpoint
 from detector.cli import ArgumentParser, UsageError, add_openpcdet_arguments, parse, run_guarded
 from detector.config import PRESETS, ConfigError, preset
 from detector.interop.openpcdet import SPCONV_LAYOUTS, load_openpcdet
@@ -69,14 +69,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             ]
         elif args.openpcdet_cfg or args.cfg_root:
             raise UsageError("--openpcdet-cfg/--cfg-root need an OpenPCDet --checkpoint (.pth)")
+        elif args.checkpoint:  # the whole checkpoint is read and checked, not only its config
+            model = load_checkpoint(args.checkpoint)
+            cfg = model.cfg
         else:
-            if args.checkpoint:
-                cfg = read_checkpoint_config(args.checkpoint)
-            else:
-                try:
-                    cfg = preset(args.preset)
-                except ConfigError as e:
-                    raise UsageError(str(e)) from None
+            try:
+                cfg = preset(args.preset)
+            except ConfigError as e:
+                raise UsageError(str(e)) from None
             model = PopRcnn(cfg)
         print(f"{cfg.name}: {', '.join(cfg.class_names)}")
         for note in notes:

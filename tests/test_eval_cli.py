@@ -372,7 +372,10 @@ def test_binary_prediction_file_and_duplicate_ids(dataset: tuple[Path, dict], tm
     write_perfect_predictions(pred, truth)
     out = tmp_path / "o"
     argv = ["--data", str(root), "--predictions", str(pred), "--out", str(out), "--quiet", "--no-figures"]
-    assert main([*argv, "--ids", "000001,000001,000002"]) == 0
+    assert main([*argv, "--ids", "000001,000001,000002"]) == 2  # a repeated id is a mistake, not a wish
+    err = capsys.readouterr().err
+    assert "000001 given more than once" in err and len(err.strip().splitlines()) == 1 and not out.exists()
+    assert main([*argv, "--ids", "000001,000002"]) == 0
     assert "2 frames evaluated" in (out / "report.md").read_text()
     (pred / "000002.txt").write_bytes(b"\xff\xfe\x00binary")
     assert main([*argv, "--ids", "000002"]) == 2

@@ -12,7 +12,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from detector.boxes import iou_3d, iou_bev
@@ -477,7 +477,8 @@ def test_class_handling_van_person_sitting_and_other_classes() -> None:
     inp = inputs_of([(g, t)])
     ig, idt, n, _ = clean_data(inp, "Car", 1)
     assert ig.tolist() == [0, 1, -1, -1, -1, -1] and n == 1
-    assert idt.tolist() == [0, 1]  # lower-case name counts; the short Pedestrian is ignored (1), not -1
+    # 'car' is not a KITTI class (names are case-sensitive): ignored and reported; the short Pedestrian is ignored (1)
+    assert idt.tolist() == [-1, 1]
     ig, idt, _, _ = clean_data(inp, "Pedestrian", 1)
     assert ig.tolist() == [-1, -1, -1, 1, 0, -1] and idt.tolist() == [-1, 1]
 
@@ -633,6 +634,7 @@ def test_adding_a_true_positive_never_lowers_ap(seed: int, score: float) -> None
 
 @settings(max_examples=15, deadline=None)
 @given(seed=st.integers(0, 10_000), n_extra=st.integers(1, 6))
+@example(seed=64, n_extra=1)  # an R11 precision of 0/0 (NaN), which once made this test fail at random
 def test_predictions_below_every_threshold_change_nothing(seed: int, n_extra: int) -> None:
     """Detections scoring below every threshold of every cell, overlapping nothing (3D and image): same AP."""
     frames = random_frames(seed, n_frames=4)
@@ -647,7 +649,10 @@ def test_predictions_below_every_threshold_change_nothing(seed: int, n_extra: in
     frames[0] = (frames[0][0], [*frames[0][1], *extra])
     after = evaluate_kitti(inputs_of(frames), metrics=("bbox", "bev", "3d"))
     for a, b in zip(after.curves, before.curves, strict=True):
-        assert a.ap_r40 == b.ap_r40 and a.ap_r11 == b.ap_r11 and a.thresholds.tolist() == b.thresholds.tolist()
+        # NaN == NaN here: a precision of 0/0 (every detection above a threshold on an ignored gt, e.g. seed 64) is NaN
+        # in the official code as in ours, and stays NaN
+        assert np.array_equal([a.ap_r40, a.ap_r11], [b.ap_r40, b.ap_r11], equal_nan=True)
+        assert a.thresholds.tolist() == b.thresholds.tolist()
 
 
 # ------------------------------------------------------------------------------------------------ the official code

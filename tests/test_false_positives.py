@@ -270,7 +270,12 @@ def make_split(root: Path) -> Path:
             [(box(12, 5), "Car", 0.85), (unlabelled, "Car", 0.9)],
             np.concatenate([fill(box(12, 5), 60, rng), fill(unlabelled, 80, rng)]),
         ),
-        "000002": ([], [], [], rng.uniform(-20, 20, (50, 4)).astype(np.float32)),
+        "000002": (
+            [],
+            [],
+            [],
+            np.column_stack([rng.uniform(-20, 20, (50, 3)), rng.uniform(0, 1, 50)]).astype(np.float32),
+        ),
     }
     pred_dir = root / "preds"
     for fid, (gb, gn, dets, pts) in frames.items():

@@ -2,8 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
+import os
+import re
+import socket
 import subprocess
 import sys
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -75,8 +80,9 @@ def test_inspect_cli_with_labels(tmp_path: Path, checkpoint: Path, kitti_frame: 
     out = tmp_path / "frame.rrd"
     assert inspect_main([str(kitti_frame), "--checkpoint", str(checkpoint), "--rerun-save", str(out)]) == 0
     back = entity_instance_counts(out)
-    labelled = [o for o in io.read_label(kitti_frame.parents[1] / "label_2" / f"{kitti_frame.stem}.txt")
-                if not o.is_dontcare]
+    labelled = [
+        o for o in io.read_label(kitti_frame.parents[1] / "label_2" / f"{kitti_frame.stem}.txt") if not o.is_dontcare
+    ]
     assert back["world/points"] == io.read_points(kitti_frame).points.shape[0]
     assert back["world/gt"] == len(labelled) > 0  # labels found next to the frame
     assert back["world/tp"] + back["world/fp"] == back["world/detections"]
@@ -180,40 +186,90 @@ def test_checkpoint_with_the_wrong_config_is_refused(tmp_path: Path, checkpoint:
     assert not list(tmp_path.glob("*.rrd*"))
 
 
+def _lines_until(proc: subprocess.Popen, pattern: str, deadline_s: float) -> tuple[re.Match | None, list[str]]:
+    """Read ``proc``'s stdout (in a thread, so a silent process cannot block us) until a line matches ``pattern``."""
+    import queue
+    import threading
+
+    lines: queue.Queue[str | None] = queue.Queue()
+    threading.Thread(target=lambda: [*map(lines.put, proc.stdout), lines.put(None)], daemon=True).start()
+    seen: list[str] = []
+    deadline = time.monotonic() + deadline_s
+    while time.monotonic() < deadline:
+        try:
+            line = lines.get(timeout=1.0)
+        except queue.Empty:
+            continue
+        if line is None:
+            break
+        seen.append(line)
+        m = re.search(pattern, line)
+        if m:
+            return m, seen
+    return None, seen
+
+
+def _wait_gone(pids: set[int], ports: set[int], deadline_s: float = 300.0) -> tuple[set[int], set[int]]:
+    """Poll until the processes ``pids`` are gone and nothing listens on ``ports``; what is still there otherwise."""
+    import psutil
+
+    def alive() -> set[int]:
+        out = set()
+        for pid in pids:
+            try:
+                if psutil.Process(pid).status() != psutil.STATUS_ZOMBIE:
+                    out.add(pid)
+            except psutil.NoSuchProcess:
+                pass
+        return out
+
+    def listening() -> set[int]:
+        return {c.laddr.port for c in psutil.net_connections("tcp") if c.status == psutil.CONN_LISTEN} & ports
+
+    deadline = time.monotonic() + deadline_s
+    while (alive() or listening()) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    return alive(), listening()
+
+
 def test_rerun_serve_binds_loopback_on_free_ports(checkpoint: Path, kitti_frame: Path) -> None:
-    import re
+    """Ready line, loopback-only listening ports, the web page; Ctrl-C exits 0 and leaves no process and no port."""
     import signal
-    import time
     import urllib.request
 
     import psutil
 
     proc = subprocess.Popen(
         [sys.executable, "-m", "workbench.inspect", str(kitti_frame), "--checkpoint", str(checkpoint), "--rerun-serve"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=REPO,
     )
+    tree: set[int] = set()
     try:
-        url = None
-        deadline = time.time() + 120
-        while time.time() < deadline and url is None:
-            line = proc.stdout.readline()
-            m = re.search(r"serving the web viewer at (http://127\.0\.0\.1:(\d+)/\S+)", line)
-            if m:
-                url, web_port = m.group(1), int(m.group(2))
-            if not line and proc.poll() is not None:
-                break
-        assert url is not None, proc.stderr.read()
-        with urllib.request.urlopen(f"http://127.0.0.1:{web_port}/", timeout=10) as r:
+        ready = r"serving the web viewer at (http://127\.0\.0\.1:(\d+)/\?url=\S+:(\d+)/proxy)"
+        m, seen = _lines_until(proc, ready, 300)
+        assert m is not None, (seen, proc.poll())
+        web_port, grpc_port = int(m.group(2)), int(m.group(3))
+        with urllib.request.urlopen(f"http://127.0.0.1:{web_port}/", timeout=60) as r:
             assert r.status == 200
-        listening = [c.laddr for ch in psutil.Process(proc.pid).children(recursive=True)
-                     for c in ch.net_connections(kind="tcp") if c.status == psutil.CONN_LISTEN]
-        assert len(listening) >= 2 and all(a.ip == "127.0.0.1" for a in listening), listening
-        assert web_port in {a.port for a in listening} and 9876 not in {a.port for a in listening}
+        children = psutil.Process(proc.pid).children(recursive=True)
+        tree = {c.pid for c in children}
+        conns = [c for ch in children for c in ch.net_connections(kind="tcp")]
+        listening = [c.laddr for c in conns if c.status == psutil.CONN_LISTEN]
+        assert {a.port for a in listening} == {web_port, grpc_port}, listening  # ours, not anybody's
+        assert all(a.ip == "127.0.0.1" for a in listening) and 9876 not in {a.port for a in listening}, listening
         proc.send_signal(signal.SIGINT)
-        assert proc.wait(timeout=30) == 0
+        assert proc.wait(timeout=300) == 0
+        assert _wait_gone(tree, {web_port, grpc_port}) == (set(), set())  # the real viewer binary too, not just a shim
     finally:
         if proc.poll() is None:
             proc.kill()
+            proc.wait()
+        for pid in tree:
+            with contextlib.suppress(psutil.Error):
+                psutil.Process(pid).kill()
 
 
 def test_grid_points_coloured_by_level(tmp_path: Path, checkpoint: Path, scene) -> None:
@@ -255,3 +311,135 @@ def test_load_demo_model(tmp_path: Path, checkpoint: Path, monkeypatch: pytest.M
     assert shipped.cfg == want.cfg and not shipped.training
     pairs = zip(shipped.state_dict().values(), want.state_dict().values(), strict=True)
     assert all(torch.equal(a, b) for a, b in pairs)
+
+
+# ---------------------------------------------------------------------------------------------------- issue 16 (D, E)
+
+
+def _one_error_line(capsys: pytest.CaptureFixture[str]) -> str:
+    err = [ln for ln in capsys.readouterr().err.strip().splitlines() if ln.strip()]
+    assert len(err) == 1 and "Traceback" not in err[0], err
+    return err[0]
+
+
+@pytest.fixture()
+def odd_frames(tmp_path: Path) -> dict[str, Path]:
+    """Frames on which a detector finds no RoIs or hardly anything: empty, all NaN, 10 points, out of range."""
+    rng = np.random.default_rng(0)
+    frames = {"empty": tmp_path / "empty.bin", "nan": tmp_path / "nan.npy", "ten": tmp_path / "ten.bin"}
+    frames["empty"].write_bytes(b"")
+    np.save(frames["nan"], np.full((100, 4), np.nan, np.float32))
+    io.write_points(frames["ten"], (rng.random((10, 4)) * [10, 4, 1, 1]).astype(np.float32))
+    behind = rng.random((1000, 4)).astype(np.float32) * [10, 10, 2, 1] + [-30, -5, -1.5, 0]  # all behind the car
+    frames["behind"] = tmp_path / "behind.bin"
+    io.write_points(frames["behind"], behind.astype(np.float32))
+    return frames
+
+
+def test_frames_without_rois_are_logged(
+    tmp_path: Path, checkpoint: Path, odd_frames: dict[str, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    for name, frame in odd_frames.items():
+        out = tmp_path / f"{name}.rrd"
+        rc = inspect_main([str(frame), "--checkpoint", str(checkpoint), "--rerun-save", str(out), "--rois", "all"])
+        assert rc == 0, (name, capsys.readouterr().err)
+        back = entity_instance_counts(out)
+        assert back["world/points"] == {"empty": 0, "nan": 0, "ten": 10, "behind": 1000}[name], name
+        assert back["summary"] == back["dadcs"] == 1, name
+        if name != "ten":
+            assert back["world/detections"] == 0 and back.get("world/grid/L0", 0) == 0, (name, back)
+    # explicit RoI ids that a frame does not have: a note, the rest is logged
+    rc = inspect_main(
+        [
+            str(odd_frames["empty"]),
+            "--checkpoint",
+            str(checkpoint),
+            "--rois",
+            "3",
+            "--rerun-save",
+            str(tmp_path / "r.rrd"),
+        ]
+    )
+    assert rc == 0
+    assert "RoI 3 not shown: this frame has 0 RoIs" in capsys.readouterr().err
+
+
+def test_rois_that_no_frame_can_have_are_refused(
+    tmp_path: Path, checkpoint: Path, kitti_frame: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    rc = inspect_main(
+        [str(kitti_frame), "--checkpoint", str(checkpoint), "--rois", "2,9999", "--rerun-save", str(tmp_path / "r.rrd")]
+    )
+    assert rc == 2
+    assert "at most 8 RoIs per frame (ids 0-7)" in _one_error_line(capsys)
+    assert not list(tmp_path.iterdir())
+
+
+def test_arguments_checked_before_any_work(
+    tmp_path: Path, kitti_frame: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import workbench.inspect as wi
+
+    def no_model(*_a, **_k):
+        raise AssertionError("the model was loaded before the arguments were checked")
+
+    monkeypatch.setattr(wi, "resolve_model", no_model)
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    free = socket.socket()
+    free.bind(("127.0.0.1", 0))
+    dead_port = free.getsockname()[1]
+    free.close()  # nobody listens there now
+    cases = [
+        (["--screenshot", str(a_file / "shot.png")], "is a file, not a folder"),
+        (["--rerun-save", str(a_file / "out.rrd")], "is a file, not a folder"),
+        (["--rerun-save", str(tmp_path / "no" / "out.rrd")], "does not exist"),
+        (["--rerun-save", str(tmp_path)], "is a folder"),
+        (["--max-frames", "0"], "--max-frames must be at least 1"),
+        (["--max-frames", "-2"], "--max-frames must be at least 1"),
+        (["--rois", "-1"], "0 or more"),
+        (["--rerun-connect", f"rerun+http://127.0.0.1:{dead_port}/proxy"], "nothing listens there"),
+        (["--rerun-connect", "http://127.0.0.1:1/x"], "expected rerun+http://HOST:PORT/proxy"),
+        (["--rerun-serve", "--host", "localhost"], "--host must be an IP address"),
+        (["--rerun-serve", "--port", "70000"], "--port must be 'auto' or 1-65535"),
+        (["--rerun-spawn", "--screenshot", str(tmp_path / "s.png")], "--screenshot renders a saved recording"),
+        (["--device", "gpu"], "not a device"),
+    ]
+    for argv, msg in cases:
+        t0 = time.monotonic()
+        assert inspect_main([str(kitti_frame), *argv]) == 2, argv
+        line = _one_error_line(capsys)
+        assert msg in line and ".partial" not in line, (argv, line)
+        assert time.monotonic() - t0 < 60, argv  # no hang (a dead URL is refused at once)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file"]
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message on a machine without CUDA")
+def test_device_cuda_without_cuda(kitti_frame: Path, checkpoint: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert inspect_main([str(kitti_frame), "--checkpoint", str(checkpoint), "--device", "cuda"]) == 2
+    line = _one_error_line(capsys)
+    assert "CUDA is not available" in line and "checkpoint" not in line, line
+
+
+def test_rerun_viewer_not_found(
+    tmp_path: Path, kitti_frame: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    empty_bin = tmp_path / "bin"
+    empty_bin.mkdir()
+    monkeypatch.setattr(sys, "executable", str(empty_bin / "python"))  # no 'rerun' beside it ...
+    monkeypatch.setenv("PATH", str(empty_bin))  # ... nor on PATH
+    for argv in (["--rerun-spawn"], ["--rerun-serve"], ["--screenshot", str(tmp_path / "s.png")]):
+        assert inspect_main([str(kitti_frame), *argv]) == 2, argv
+        line = _one_error_line(capsys)
+        assert "Rerun viewer" in line and "nor on PATH" in line, (argv, line)
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o002], ids=["umask022", "umask002"])
+def test_recording_gets_the_usual_permissions(tmp_path: Path, checkpoint: Path, kitti_frame: Path, umask: int) -> None:
+    old = os.umask(umask)
+    try:
+        rc = inspect_main([str(kitti_frame), "--checkpoint", str(checkpoint), "--rerun-save", str(tmp_path / "p.rrd")])
+        assert rc == 0
+    finally:
+        os.umask(old)
+    assert (tmp_path / "p.rrd").stat().st_mode & 0o777 == 0o666 & ~umask

@@ -22,8 +22,8 @@ REPO = Path(__file__).resolve().parents[1]
 def cloud(n: int, cols: int = 4, seed: int = 0) -> np.ndarray:
     rng = np.random.default_rng(seed)
     pts = np.column_stack([rng.uniform(-50, 50, (n, 3)), rng.uniform(0, 1, n)]).astype(np.float32)
-    if cols > 4:
-        pts = np.column_stack([pts, rng.uniform(0, 31, (n, cols - 4))]).astype(np.float32)
+    if cols > 4:  # a nuScenes ring index: a whole number 0-31
+        pts = np.column_stack([pts, rng.integers(0, 32, (n, cols - 4))]).astype(np.float32)
     return pts
 
 
@@ -59,8 +59,9 @@ def test_waymo_six_floats_detected_by_plausibility(tmp_path: Path) -> None:
     pc = io.read_points(p)
     assert pc.source == "waymo" and len(pc) == n
     assert np.allclose(pc.points[:, :3], six[:, :3]) and np.allclose(pc.points[:, 3], np.tanh(six[:, 3]))
-    forced = io.read_points(p, layout="kitti")
-    assert len(forced) == n * 6 // 4
+    # Forcing KITTI used to give n * 6 / 4 garbage points (timestamps as coordinates); the gate now refuses it.
+    with pytest.raises(io.FrameFormatError, match=r"read as kitti \(4 floats\), as layout='kitti' says so: only 33%"):
+        io.read_points(p, layout="kitti")
 
 
 def test_npy_widths(tmp_path: Path) -> None:

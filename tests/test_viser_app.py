@@ -40,8 +40,13 @@ def view_frame(tiny_model, kitti_root: Path, sim_frame) -> ViewFrame:
     """The simulated frame through the tiny model, with ground truth and TP/FP status."""
     from workbench.inspect import frame_labels, resolve_frames
 
-    fr = resolve_frames(str(kitti_root / "training" / "velodyne" / f"{sim_frame.frame_id}.bin"),
-                        labels=None, calib=None, split="val", ids=None)[0]
+    fr = resolve_frames(
+        str(kitti_root / "training" / "velodyne" / f"{sim_frame.frame_id}.bin"),
+        labels=None,
+        calib=None,
+        split="val",
+        ids=None,
+    )[0]
     out = tiny_model.detect(sim_frame.points, trace=True)
     assert len(out.detections) >= 2, "the test needs at least two detections"
     return ViewFrame(fr.name, out.trace, frame_labels(fr, out.detections, tiny_model.cfg.class_names))
@@ -134,15 +139,26 @@ def test_tpfp_layer_and_fp_browser(tiny_model, view_frame: ViewFrame) -> None:
     fp = np.flatnonzero(lab.pred_status < 0)
     assert fp.size, "the untrained model should give at least one false positive"
     b = det.boxes.numpy()
-    table = pd.DataFrame({
-        "frame": [view_frame.name, "other"], "category": ["Car", "Car"], "score": [0.9, 0.5],
-        "error_type": ["Bkg", "Loc"],
-        **{c: [b[fp[0], j], 1.0] for j, c in enumerate(("x", "y", "z", "dx", "dy", "dz"))},
-        "heading": [b[fp[0], 6], 0.0],
-    })
+    table = pd.DataFrame(
+        {
+            "frame": [view_frame.name, "other"],
+            "category": ["Car", "Car"],
+            "score": [0.9, 0.5],
+            "error_type": ["Bkg", "Loc"],
+            **{c: [b[fp[0], j], 1.0] for j, c in enumerate(("x", "y", "z", "dx", "dy", "dz"))},
+            "heading": [b[fp[0], 6], 0.0],
+        }
+    )
     frames = [view_frame, ViewFrame("other", view_frame.trace, None)]
-    app = WorkbenchApp(start_server(), frames.__getitem__, 2, tiny_model.cfg.class_names, fp_table=table,
-                       frame_names=[f.name for f in frames], max_points=5000)
+    app = WorkbenchApp(
+        start_server(),
+        frames.__getitem__,
+        2,
+        tiny_model.cfg.class_names,
+        fp_table=table,
+        frame_names=[f.name for f in frames],
+        max_points=5000,
+    )
     try:
         app.layer_boxes["tpfp"].value = True
         seg = app.layer_handles("tpfp")[0]
@@ -223,9 +239,24 @@ def test_serve_cli_runs_and_stops(tmp_path: Path, tiny_model, kitti_root: Path, 
     _write_predictions(preds / f"{sim_frame.frame_id}.txt", frame)
     stop = threading.Event()
     rc: list[int] = []
-    t = threading.Thread(target=lambda: rc.append(main(
-        [str(kitti_root), "--split", "all", "--checkpoint", str(ckpt), "--predictions", str(preds),
-         "--max-points", "3000"], stop=stop)))
+    t = threading.Thread(
+        target=lambda: rc.append(
+            main(
+                [
+                    str(kitti_root),
+                    "--split",
+                    "all",
+                    "--checkpoint",
+                    str(ckpt),
+                    "--predictions",
+                    str(preds),
+                    "--max-points",
+                    "3000",
+                ],
+                stop=stop,
+            )
+        )
+    )
     t.start()
     try:
         url = None
@@ -271,7 +302,18 @@ def test_serve_cli_bad_input(capsys) -> None:
     assert main(["/no/such/frame.bin", "--port", "99999"]) == 2
 
 
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message on a machine without CUDA")
+def test_serve_cli_device_cuda_without_cuda(kitti_root: Path, sim_frame, capsys) -> None:
+    from workbench.serve import main
+
+    frame = kitti_root / "training" / "velodyne" / f"{sim_frame.frame_id}.bin"
+    assert main([str(frame), "--device", "cuda"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "CUDA is not available" in err[0] and "checkpoint" not in err[0], err
+
+
 def test_serve_process_ctrl_c_shuts_down_cleanly(tmp_path: Path, tiny_model, kitti_root: Path, sim_frame) -> None:
+    import queue
     import signal
     import subprocess
     import sys
@@ -282,26 +324,77 @@ def test_serve_process_ctrl_c_shuts_down_cleanly(tmp_path: Path, tiny_model, kit
     frame = kitti_root / "training" / "velodyne" / f"{sim_frame.frame_id}.bin"
     proc = subprocess.Popen(
         [sys.executable, "-m", "workbench.serve", str(frame), "--checkpoint", str(ckpt), "--max-points", "2000"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=Path(__file__).resolve().parents[1],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=Path(__file__).resolve().parents[1],
     )
     try:
+        lines: queue.Queue[str | None] = queue.Queue()  # read in a thread: a silent process cannot block the test
+        threading.Thread(target=lambda: [*map(lines.put, proc.stdout), lines.put(None)], daemon=True).start()
         url = None
-        assert proc.stdout is not None
-        for line in proc.stdout:  # the viser banner first, then our line
-            if line.startswith("serving the workbench at "):
-                url = line.split()[4]
+        deadline = time.monotonic() + 300  # generous: a loaded machine is slow
+        while url is None and time.monotonic() < deadline:
+            try:
+                line = lines.get(timeout=1.0)
+            except queue.Empty:
+                continue
+            if line is None:
                 break
-        assert url is not None, proc.stderr.read() if proc.stderr else ""
+            if line.startswith("serving the workbench at "):  # the viser banner first, then our line
+                url = line.split()[4]
+        assert url is not None, proc.poll()
         port = int(url.rsplit(":", 1)[1])
         assert _listen_addrs(port) == {"127.0.0.1"}
         proc.send_signal(signal.SIGINT)  # Ctrl-C
-        assert proc.wait(timeout=30) == 0
+        assert proc.wait(timeout=300) == 0
         assert "stopping the server" in (proc.stderr.read() if proc.stderr else "")
         assert not _listen_addrs(port)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def test_start_server_refuses_a_busy_port(tiny_model, view_frame: ViewFrame) -> None:
+    """viser itself would move on to the next port, silently; the workbench says so instead."""
+    import socket
+
+    from detector.cli import UsageError
+
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        busy = held.getsockname()[1]
+        with pytest.raises(UsageError, match=f"--port {busy}: the port is already in use"):
+            server = start_server(port=busy)
+            server.stop()  # only reached when the check is missing
+        assert not _listen_addrs(busy + 1)  # nothing was started on the next port either
+
+
+def _ipv6_loopback() -> bool:
+    import socket
+
+    try:
+        with socket.socket(socket.AF_INET6) as s:
+            s.bind(("::1", 0))
+        return True
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not _ipv6_loopback(), reason="no IPv6 loopback on this machine")
+def test_ipv6_loopback_url_is_bracketed(tiny_model, view_frame: ViewFrame) -> None:
+    app = WorkbenchApp(start_server("::1"), [view_frame].__getitem__, 1, tiny_model.cfg.class_names, max_points=500)
+    try:
+        port = app.server.get_port()
+        assert app.url == f"http://[::1]:{port}"
+        assert _listen_addrs(port) == {"::1"}
+        with urllib.request.urlopen(app.url, timeout=60) as r:
+            assert r.status == 200
+    finally:
+        app.stop()
+    assert not _listen_addrs(port)
 
 
 def test_serve_ready_frames_for_notebooks(tiny_model, view_frame: ViewFrame) -> None:

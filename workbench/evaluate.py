@@ -12,8 +12,13 @@ beside ours, labelled as numbers from a different dataset) and three figures (``
 ``pr_curves.png``, ``recall_vs_points.png``). Definitions: `../shared/reference/EVALUATION.md` §1 (KITTI) and §2
 (Waymo); implementations in :mod:`workbench.analysis`.
 
-Everything is read and computed before anything is written, and every file is written atomically: bad input gives
-one line on stderr, exit status 2, and no output. Without ``--predictions`` the detector runs over the split
+Every output path and option is checked before any work, and the outputs are written into a hidden staging folder
+(``.OUT_DIR.partial-*`` beside ``OUT_DIR``, or ``OUT_DIR/.partial-*`` when it exists) that is moved into place only
+when the run is complete: bad input, a full disk, Ctrl-C or SIGTERM give one line on stderr (exit status 2, 130 or
+143) and no output; a folder the user already had keeps its other files. A run replaces the outputs of an earlier
+run in the same ``OUT_DIR``: ``report.md`` embeds only the figures this run drew, and the figures (and, when the
+detector ran, the ``predictions/<id>.txt`` files) of an earlier run that this run did not write are removed, so the
+folder never mixes two runs. Without ``--predictions`` the detector runs over the split
 (``--checkpoint``, ``--preset``, or by default the demo model in ``assets/models``) and writes its KITTI result files
 (with scores, the 2D box projected through ``P2``) to ``OUT_DIR/predictions`` first, so other tools can read them;
 :func:`predict_split` runs any ``predict(frame) -> list[KittiObject]`` and :func:`detections_to_kitti` turns LiDAR
@@ -34,7 +39,16 @@ import numpy as np
 import torch
 
 from detector.boxes import boxes_lidar_to_camera, corners
-from detector.cli import ArgumentParser, UsageError, add_openpcdet_arguments, parse, run_guarded
+from detector.cli import (
+    ArgumentParser,
+    UsageError,
+    add_openpcdet_arguments,
+    check_device,
+    check_output_folder,
+    parse,
+    run_guarded,
+    staged_output,
+)
 from detector.data.fov import model_points
 from detector.data.io import Calibration, KittiObject, LabelError, atomic_write, read_label, write_label
 from detector.data.kitti import KittiDataset, KittiFrame
@@ -48,6 +62,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "DEFAULT_IMAGE_SIZE",
+    "FIGURES",
     "Evaluation",
     "Predictor",
     "add_data_arguments",
@@ -66,6 +81,12 @@ __all__ = [
 DEFAULT_IMAGE_SIZE = (1242, 375)
 Predictor = Callable[[KittiFrame], Sequence[KittiObject]]
 PROG = "python -m workbench.evaluate"
+#: The figures of a report: file name and caption.
+FIGURES = {
+    "ap_vs_range.png": "AP vs range",
+    "pr_curves.png": "Precision-recall curves",
+    "recall_vs_points.png": "Recall vs points in box",
+}
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -292,13 +313,15 @@ _NOTE = (
 )
 
 
-def _report(ev: Evaluation) -> str:
+def _report(ev: Evaluation, figures: Sequence[str] = tuple(FIGURES)) -> str:
+    """``report.md``; ``figures``: the PNG names (of :data:`FIGURES`) written beside it, the only ones it embeds."""
     from workbench.analysis.breakdown import (
         kitti_summary_table,
         table_i,
         table_kitti_val,
         table_range,
         to_markdown,
+        unknown_classes_note,
         waymo_summary_table,
     )
     from workbench.analysis.paper import published_table
@@ -320,6 +343,7 @@ def _report(ev: Evaluation) -> str:
         f"- Frames without a prediction file (scored as no detections): {len(missing)}"
         + (": " + ", ".join(missing[:20]) + (" ..." if len(missing) > 20 else "") if missing else ""),
         "- Ground truth lines: " + ", ".join(f"{k} {v}" for k, v in counts.items()),
+        *([f"- {note}"] if (note := unknown_classes_note(inputs.unknown_classes)) else []),
         f"- Waymo-style range: centre distance `{info.get('range_mode')}` "
         "(`3d` = official Hypot3, `bev` = hypot(x, y)); Vehicle = KITTI Car",
         "",
@@ -356,12 +380,11 @@ def _report(ev: Evaluation) -> str:
         "",
         "## Figures",
         "",
-        "![AP vs range](ap_vs_range.png)",
-        "",
-        "![Precision-recall curves](pr_curves.png)",
-        "",
-        "![Recall vs points in box](recall_vs_points.png)",
-        "",
+        *(
+            [line for name in figures for line in (f"![{FIGURES[name]}]({name})", "")]
+            if figures
+            else ["No figures were drawn in this run (`--no-figures`).", ""]
+        ),
         "## Protocol",
         "",
         "- KITTI: the official `eval.py` algorithm (clean_data, 41 thresholds, Van/Person_sitting ignored, min-height "
@@ -375,15 +398,13 @@ def _report(ev: Evaluation) -> str:
     return "\n".join(lines)
 
 
-def write_outputs(ev: Evaluation, out_dir: str | Path, *, figures: bool = True) -> list[Path]:
-    """Render everything in memory, then write ``metrics.csv``, ``report.md`` and the PNGs atomically."""
+def _render(ev: Evaluation, figures: bool) -> dict[str, bytes]:
+    """Every output file in memory: ``report.md`` and the PNGs (``metrics.csv`` is written by its own writer)."""
     import io
 
-    from workbench.analysis.breakdown import recall_by_points, write_metrics_csv
+    from workbench.analysis.breakdown import recall_by_points
     from workbench.analysis.paper import published_table
 
-    out_dir = Path(out_dir)
-    report = _report(ev)
     pngs: dict[str, bytes] = {}
     if figures:
         from workbench.analysis.plots import plot_ap_vs_range, plot_pr_curves, plot_recall_vs_points
@@ -396,16 +417,31 @@ def write_outputs(ev: Evaluation, out_dir: str | Path, *, figures: bool = True) 
             buf = io.BytesIO()
             fig.savefig(buf, format="png", dpi=110)
             pngs[name] = buf.getvalue()
-    out_dir.mkdir(parents=True, exist_ok=True)
-    written = [out_dir / "metrics.csv", out_dir / "report.md"]
-    write_metrics_csv(ev.table, written[0])
-    with atomic_write(written[1], "w") as f:
-        f.write(report)
-    for name, data in pngs.items():
-        with atomic_write(out_dir / name, "wb") as f:
+    return {"report.md": _report(ev, list(pngs)).encode(), **pngs}
+
+
+def _write_files(ev: Evaluation, folder: Path, *, figures: bool) -> list[str]:
+    """Render everything in memory, then write ``metrics.csv``, ``report.md`` and the PNGs into ``folder``."""
+    from workbench.analysis.breakdown import write_metrics_csv
+
+    files = _render(ev, figures)
+    write_metrics_csv(ev.table, folder / "metrics.csv")
+    for name, data in files.items():
+        with atomic_write(folder / name, "wb") as f:
             f.write(data)
-        written.append(out_dir / name)
-    return written
+    return ["metrics.csv", *files]
+
+
+def write_outputs(ev: Evaluation, out_dir: str | Path, *, figures: bool = True) -> list[Path]:
+    """Write ``metrics.csv``, ``report.md`` and the PNGs to ``out_dir``: all or none.
+
+    Staged by :func:`detector.cli.staged_output`; figures of an earlier run in ``out_dir`` that this one does not
+    write (``figures=False``) are removed.
+    """
+    out_dir = Path(out_dir)
+    with staged_output(out_dir, stale=FIGURES) as stage:
+        names = _write_files(ev, stage.root, figures=figures)
+    return [out_dir / n for n in names]
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -430,10 +466,21 @@ def add_data_arguments(p: ArgumentParser) -> None:
 
 
 def select_ids(args: Any, dataset: KittiDataset) -> list[str]:
-    """The frames of ``dataset`` chosen by ``--ids`` (comma-separated, in the split) and ``--frames-limit``."""
+    """The frames of ``dataset`` chosen by ``--ids`` (comma-separated, in the split, each once) and ``--frames-limit``.
+
+    Raises:
+        UsageError: ``--frames-limit`` below 1, an id given twice or not in the split, or no frame left.
+    """
     ids = list(dataset.ids)
-    if args.ids:
-        wanted = list(dict.fromkeys(i.strip() for i in args.ids.split(",") if i.strip()))
+    if args.frames_limit is not None and args.frames_limit < 1:
+        raise UsageError(f"--frames-limit must be >= 1, got {args.frames_limit}")
+    if args.ids is not None:
+        wanted = [i.strip() for i in args.ids.split(",") if i.strip()]
+        if not wanted:
+            raise UsageError(f"--ids {args.ids!r}: no frame id given")
+        repeated = [i for i in dict.fromkeys(wanted) if wanted.count(i) > 1]
+        if repeated:
+            raise UsageError(f"--ids: {', '.join(repeated[:5])} given more than once")
         unknown = [i for i in wanted if i not in set(ids)]
         if unknown:
             raise UsageError(f"--ids: {', '.join(unknown[:5])} not in split {args.split!r}")
@@ -467,37 +514,44 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parse(_parser(), argv)
 
     def body() -> int:
-        if args.frames_limit is not None and args.frames_limit < 1:
-            raise UsageError(f"--frames-limit must be >= 1, got {args.frames_limit}")
-        out = Path(args.out)
-        if out.exists() and not out.is_dir():
-            raise UsageError(f"{out}: --out exists and is not a folder")
+        out = check_output_folder(args.out)
+        run_model = args.predictions is None
+        if run_model:
+            check_device(args.device)
         dataset = KittiDataset(args.data, args.split)
         split_frames = len(dataset.ids)
         ids = select_ids(args, dataset)
-        pred_dir = args.predictions
-        if pred_dir is None:
-            pred_dir = out / "predictions"
-            if not _run_detector(args, dataset, ids, pred_dir):
-                return 0  # a non-zero rank of a sharded run: rank 0 scores
-        preds, missing, others = load_predictions(pred_dir, ids)
-        if missing:
-            print(
-                f"{PROG}: warning: {len(missing)} of {len(ids)} frames have no prediction file "
-                "(scored as no detections; listed in report.md)",
-                file=sys.stderr,
-            )
-        info = {
-            "data": args.data,
-            "split": args.split,
-            "split_frames": split_frames,
-            "predictions": str(pred_dir),
-            "missing": missing,
-            "others": others,
-            "range_mode": args.range_mode,
-        }
-        ev = evaluate_split(dataset, ids, preds, range_mode=args.range_mode, progress=not args.quiet, info=info)
-        written = write_outputs(ev, out, figures=not args.no_figures)
+        if run_model and _world()[1] != 0:  # a non-zero rank of a sharded run: predict its shard, rank 0 scores
+            _run_detector(args, dataset, ids, None)
+            return 0
+        stale = [*FIGURES, *(["predictions/*.txt"] if run_model else [])]
+        with staged_output(out, stale=stale) as stage:
+            if run_model:
+                pred_dir = stage.path("predictions")
+                pred_dir.mkdir(exist_ok=True)
+                _run_detector(args, dataset, ids, pred_dir)
+                shown = out / "predictions"
+            else:
+                pred_dir = shown = Path(args.predictions)
+            preds, missing, others = load_predictions(pred_dir, ids)
+            if missing:
+                print(
+                    f"{PROG}: warning: {len(missing)} of {len(ids)} frames have no prediction file "
+                    "(scored as no detections; listed in report.md)",
+                    file=sys.stderr,
+                )
+            info = {
+                "data": args.data,
+                "split": args.split,
+                "split_frames": split_frames,
+                "predictions": str(shown),
+                "missing": missing,
+                "others": others,
+                "range_mode": args.range_mode,
+            }
+            ev = evaluate_split(dataset, ids, preds, range_mode=args.range_mode, progress=not args.quiet, info=info)
+            names = _write_files(ev, stage.root, figures=not args.no_figures)
+        written = [out / n for n in names] + ([shown] if run_model else [])
         print(f"wrote {', '.join(str(p) for p in written)}")
         _print_headline(ev)
         return 0
@@ -505,29 +559,38 @@ def main(argv: Sequence[str] | None = None) -> int:
     return run_guarded(PROG, body)
 
 
-def _run_detector(args: Any, dataset: KittiDataset, ids: Sequence[str], pred_dir: Path) -> bool:
-    """Run the detector over ``ids``, writing one result file per frame to ``pred_dir``; True on the scoring rank.
-
-    Under ``torchrun`` (WORLD_SIZE > 1) every rank predicts its shard ``ids[rank::world]`` and rank 0 scores once all
-    ranks are done (gloo barrier; the result files are the gathered output).
-    """
+def _world() -> tuple[int, int]:
+    """``(world size, rank)`` of a ``torchrun`` launch; ``(1, 0)`` otherwise."""
     import os
 
+    return int(os.environ.get("WORLD_SIZE", "1")), int(os.environ.get("RANK", "0"))
+
+
+def _run_detector(args: Any, dataset: KittiDataset, ids: Sequence[str], pred_dir: Path | None) -> None:
+    """Run the detector over ``ids``, writing one result file per frame to ``pred_dir``.
+
+    Under ``torchrun`` (WORLD_SIZE > 1) every rank predicts its shard ``ids[rank::world]`` into rank 0's
+    ``pred_dir`` (its staging folder, sent to the other ranks, which pass None), and rank 0 scores once all ranks are
+    done (gloo barrier; the result files are the gathered output).
+    """
     import torch
 
     from workbench.inspect import DEMO_CHECKPOINT, resolve_model
 
     if args.checkpoint is None and args.preset is None and not DEMO_CHECKPOINT.is_file():
         raise UsageError("give --predictions, --checkpoint or --preset (there is no demo model in assets/models yet)")
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    rank = int(os.environ.get("RANK", "0"))
-    if world > 1 and not torch.distributed.is_initialized():
-        torch.distributed.init_process_group("gloo")
+    world, rank = _world()
+    if world > 1:
+        if not torch.distributed.is_initialized():
+            torch.distributed.init_process_group("gloo")
+        shared = [str(pred_dir.resolve()) if pred_dir is not None else None]
+        torch.distributed.broadcast_object_list(shared, src=0)
+        pred_dir = Path(shared[0])
+    assert pred_dir is not None
     model, warning = resolve_model(args.checkpoint, args.preset, args.device, args.openpcdet_cfg, args.cfg_root)
     if warning and rank == 0:
         print(f"{PROG}: warning: {warning}", file=sys.stderr)
     names = model.cfg.class_names
-    pred_dir.mkdir(parents=True, exist_ok=True)
 
     def predict(frame: Any) -> list[KittiObject]:
         if frame.calib is None:
@@ -541,8 +604,6 @@ def _run_detector(args: Any, dataset: KittiDataset, ids: Sequence[str], pred_dir
         torch.distributed.barrier()
         if rank != 0:
             torch.distributed.destroy_process_group()
-            return False
-    return True
 
 
 def _print_headline(ev: Evaluation) -> None:

@@ -24,26 +24,37 @@ each type is computed per class and range bucket — definitions in :mod:`workbe
 false positives. Predictions come from ``--predictions`` (KITTI result files,
 :func:`workbench.evaluate.load_predictions`) or from running the detector here
 (:func:`workbench.evaluate.predict_split`, in memory, with the DADCS trace; default: the demo model). Everything is
-computed before anything is written, and files are written atomically: bad input gives one line on stderr, exit
-status 2, and no output.
+computed before anything is written, every output path is checked before any work, and the outputs (the recording
+included) are staged and moved into place together at the end (:func:`detector.cli.staged_output`): bad input, a
+full disk, Ctrl-C or SIGTERM give one line on stderr (exit status 2, 130 or 143) and no output; a folder the user
+already had keeps its other files. A run replaces the outputs of an earlier run in ``OUT_DIR``: ``delta_ap.png`` and
+``gallery/NNN_*.png`` files of an earlier run that this run does not write are removed.
 """
 
 from __future__ import annotations
 
 import functools
-import os
 import sys
-import tempfile
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from detector.cli import ArgumentParser, UsageError, parse, run_guarded
+from detector.cli import (
+    ArgumentParser,
+    UsageError,
+    check_device,
+    check_output_file,
+    check_output_folder,
+    parse,
+    run_guarded,
+    staged_output,
+)
 from detector.data.fov import model_points
 from detector.data.io import KittiObject, LabelError, atomic_write
 from detector.data.kitti import KittiDataset, KittiFrame, labels_to_lidar
+from workbench.analysis.breakdown import unknown_classes_note
 from workbench.analysis.false_positives import (
     ERROR_TYPES,
     ErrorConfig,
@@ -54,6 +65,7 @@ from workbench.analysis.false_positives import (
     error_counts,
     false_positive_table,
     miss_table,
+    unknown_class_counts,
 )
 
 if TYPE_CHECKING:
@@ -63,6 +75,9 @@ if TYPE_CHECKING:
 __all__ = ["build_report", "main", "plot_delta_ap", "plot_fp_crop"]
 
 PROG = "python -m workbench.fp"
+#: Files written to ``OUT_DIR`` (besides ``gallery/``); ``STALE``: those of an earlier run that this one replaces.
+OUTPUTS = ("false_positives.csv", "misses.csv", "delta_ap.csv", "errors.md", "report.md", "delta_ap.png")
+STALE = ("delta_ap.png", "gallery/[0-9][0-9][0-9]_*.png")
 _BOX_COLS = ["x", "y", "z", "dx", "dy", "dz", "heading"]
 
 
@@ -141,8 +156,8 @@ def _frame_inputs(
             raise LabelError(f"{dataset.label_dir / (frame_id + '.txt')}: frame {frame_id} has no label file")
         if frame.calib is None:
             raise LabelError(f"{dataset.calib_dir / (frame_id + '.txt')}: frame {frame_id} has no calibration file")
-        gt = labels_to_lidar(frame.objects, frame.calib)
-        det = labels_to_lidar(preds.get(frame_id, []), frame.calib)
+        gt = labels_to_lidar(frame.objects, frame.calib, where=str(frame.files.label or frame_id))
+        det = labels_to_lidar(preds.get(frame_id, []), frame.calib, where=f"predictions of frame {frame_id}")
         scores = np.array([o.score for o in det.objects], np.float64)
         yield FrameInput(
             frame_id, gt.boxes, gt.names, det.boxes, det.names, scores, frame.points, density.get(frame_id)
@@ -171,6 +186,7 @@ def build_report(counts: pd.DataFrame, dap: pd.DataFrame, config: ErrorConfig, i
         f"range buckets by {config.range_mode.upper()} centre distance",
         f"- possibly unlabelled: Bkg with score >= {config.unlabelled_min_score:g} and >= "
         f"{config.unlabelled_min_points} points inside",
+        *([f"- {info['unknown_classes']}"] if info.get("unknown_classes") else []),
         "- definitions: TIDE adapted to 3D boxes (EVALUATION.md §3; `workbench/analysis/false_positives.py`); AP is "
         "the Waymo-metrics trapezoid AP over the precision envelope, x 100; ΔAP = max(AP with that type fixed - AP, 0)",
         "",
@@ -278,41 +294,51 @@ def _figure_png(fig: Figure) -> bytes:
 
 
 def _log_rerun(
-    path: Path, listed: pd.DataFrame, by_frame: dict[str, FrameErrors], load_points: Any, classes: Sequence[str]
+    path: Path,
+    listed: pd.DataFrame,
+    by_frame: dict[str, FrameErrors],
+    load_points: Any,
+    classes: Sequence[str],
+    recording_id: str | None = None,
 ) -> None:
-    """One ``fp`` step per listed row, written to a temporary file beside ``path`` and renamed at the end."""
+    """One ``fp`` step per listed row, written to ``path`` (a staged file: the caller moves it into place)."""
     import rerun as rr
 
     from workbench.rerun_log import STATUS_COLORS, boxes3d, log_static
 
-    fd, name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".rrd.partial", dir=path.parent)
-    os.close(fd)
-    tmp = Path(name)
-    rec = rr.RecordingStream("pop_rcnn_workbench", recording_id=f"fp-{path.stem}")
+    rec = rr.RecordingStream("pop_rcnn_workbench", recording_id=recording_id or f"fp-{path.stem}")
+    rec.save(str(path))
+    log_static(rec, classes)
+    for step, row in enumerate(listed.itertuples(index=False)):
+        r = row._asdict()
+        fe = by_frame[r["frame"]]
+        pts = load_points(r["frame"])
+        rec.set_time("fp", sequence=step)
+        rec.log("world/points", rr.Points3D(pts[:, :3], colors=(170, 170, 170), radii=0.02))
+        box = np.array([r[c] for c in _BOX_COLS], np.float64)
+        label = f"{r['error_type']} {r['category']} {r['score']:.2f} IoU {r['best_iou']:.2f}"
+        rec.log("world/fp", boxes3d(box, labels=[label], colors=STATUS_COLORS["fp"], radius=0.06))
+        rec.log("world/gt", boxes3d(fe.gt_boxes, labels=list(fe.gt_names), colors=(60, 160, 60), radius=0.02))
+        others = np.delete(fe.pred_boxes, int(r["det_index"]), axis=0)
+        rec.log("world/detections", boxes3d(others, colors=(120, 120, 120), radius=0.015))
+        table = "\n".join(f"| {k} | {v:.3f} |" if isinstance(v, float) else f"| {k} | {v} |" for k, v in r.items())
+        text = f"### False positive {step + 1} of {len(listed)}\n\n| field | value |\n|---|---|\n{table}"
+        rec.log("fp/info", rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN))
+    rec.flush()
+    rec.disconnect()
+
+
+def _check_rerun_save(rrd: Path, out: Path) -> None:
+    """``--rerun-save``: a file in a folder that exists (or in ``--out``), not one of the other outputs."""
+    import os
+
+    check_output_file(rrd, "--rerun-save", inside=out)
     try:
-        rec.save(str(tmp))
-        log_static(rec, classes)
-        for step, row in enumerate(listed.itertuples(index=False)):
-            r = row._asdict()
-            fe = by_frame[r["frame"]]
-            pts = load_points(r["frame"])
-            rec.set_time("fp", sequence=step)
-            rec.log("world/points", rr.Points3D(pts[:, :3], colors=(170, 170, 170), radii=0.02))
-            box = np.array([r[c] for c in _BOX_COLS], np.float64)
-            label = f"{r['error_type']} {r['category']} {r['score']:.2f} IoU {r['best_iou']:.2f}"
-            rec.log("world/fp", boxes3d(box, labels=[label], colors=STATUS_COLORS["fp"], radius=0.06))
-            rec.log("world/gt", boxes3d(fe.gt_boxes, labels=list(fe.gt_names), colors=(60, 160, 60), radius=0.02))
-            others = np.delete(fe.pred_boxes, int(r["det_index"]), axis=0)
-            rec.log("world/detections", boxes3d(others, colors=(120, 120, 120), radius=0.015))
-            table = "\n".join(f"| {k} | {v:.3f} |" if isinstance(v, float) else f"| {k} | {v} |" for k, v in r.items())
-            text = f"### False positive {step + 1} of {len(listed)}\n\n| field | value |\n|---|---|\n{table}"
-            rec.log("fp/info", rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN))
-        rec.flush()
-        rec.disconnect()
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+        rel = Path(os.path.abspath(rrd)).relative_to(os.path.abspath(out))
+    except ValueError:
+        return
+    if str(rel) in OUTPUTS or (rel.parts and rel.parts[0] == "gallery"):
+        raise UsageError(f"{rrd}: --rerun-save would overwrite an output of --out {out}; give another file name")
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -331,15 +357,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise UsageError(f"--top must be >= 0, got {args.top}")
         if not 0.0 <= args.background_iou <= 1.0:
             raise UsageError(f"--background-iou must lie in [0, 1], got {args.background_iou}")
-        out = Path(args.out)
-        if out.exists() and not out.is_dir():
-            raise UsageError(f"{out}: --out exists and is not a folder")
+        out = check_output_folder(args.out)
         rrd = Path(args.rerun_save) if args.rerun_save else None
         if rrd is not None:
-            if rrd.is_dir():
-                raise UsageError(f"{rrd}: is a directory; give a file name ending in .rrd")
-            if not rrd.parent.exists() and rrd.parent.resolve() != out.resolve():  # --out is created below
-                raise UsageError(f"{rrd.parent}: folder of --rerun-save does not exist")
+            _check_rerun_save(rrd, out)
+        if args.predictions is None:
+            check_device(args.device)
         dataset = KittiDataset(args.data, args.split)
         from workbench.evaluate import select_ids
 
@@ -368,6 +391,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         dap = delta_ap(frames, config)
         counts = error_counts(frames, config)
         info = {"data": args.data, "split": args.split, "frames": len(ids), "source": source}
+        info["unknown_classes"] = unknown_classes_note(unknown_class_counts(frames))
         errors_md = build_report(counts, dap, config, info)
         listed = fps if args.top == 0 else fps.head(args.top)
         from workbench.analysis.breakdown import to_markdown
@@ -405,23 +429,21 @@ def main(argv: Sequence[str] | None = None) -> int:
                 fig = plot_fp_crop(r, load_points(row.frame), by_frame[row.frame])
                 pngs[f"gallery/{k:03d}_{row.frame}_{row.error_type}.png"] = _figure_png(fig)
 
-        out.mkdir(parents=True, exist_ok=True)
-        written = []
-        for name, df in (("false_positives.csv", fps), ("misses.csv", misses), ("delta_ap.csv", dap)):
-            with atomic_write(out / name) as f:
-                df.to_csv(f, index=False)
-            written.append(out / name)
-        for name, text in (("errors.md", errors_md), ("report.md", report_md)):
-            with atomic_write(out / name) as f:
-                f.write(text)
-            written.append(out / name)
-        if pngs:
-            (out / "gallery").mkdir(exist_ok=True)
-        for name, data in pngs.items():
-            with atomic_write(out / name, "wb") as f:
-                f.write(data)
+        texts = {"errors.md": errors_md, "report.md": report_md}
+        with staged_output(out, stale=STALE) as stage:
+            for name, df in (("false_positives.csv", fps), ("misses.csv", misses), ("delta_ap.csv", dap)):
+                with atomic_write(stage.path(name)) as f:
+                    df.to_csv(f, index=False)
+            for name, text in texts.items():
+                with atomic_write(stage.path(name)) as f:
+                    f.write(text)
+            for name, data in pngs.items():
+                with atomic_write(stage.path(name), "wb") as f:
+                    f.write(data)
+            if rrd is not None:
+                _log_rerun(stage.target(rrd), listed, by_frame, load_points, config.classes, f"fp-{rrd.stem}")
+        written = [out / n for n in ("false_positives.csv", "misses.csv", "delta_ap.csv", *texts)]
         if rrd is not None:
-            _log_rerun(rrd, listed, by_frame, load_points, config.classes)
             written.append(rrd)
         print(f"wrote {', '.join(str(p) for p in written)}" + (f" and {len(pngs)} PNGs" if pngs else ""))
         print(counts.to_string(index=False))

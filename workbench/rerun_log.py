@@ -283,8 +283,9 @@ def log_trace(
     ids = ids[trace.grid.roi_batch_index.cpu().numpy()[ids] == 0] if ids.size else ids
     idx_t = torch.as_tensor(ids, dtype=torch.long)
     for k, lv in enumerate(trace.grid.levels):
+        # (RoIs, grid points, C) -> one row per grid point; flatten, not reshape(n, -1): a frame may have no RoIs
         p = lv.points[idx_t].reshape(-1, 3).detach().cpu().numpy()
-        pooled = lv.features[idx_t].reshape(p.shape[0], -1).detach().norm(dim=1).cpu().numpy()
+        pooled = lv.features[idx_t].flatten(0, 1).detach().norm(dim=1).cpu().numpy()
         empty = lv.empty[idx_t].reshape(-1).cpu().numpy()
         if color_grid_by == "level":
             col = np.tile(np.array(LEVEL_COLORS[k % len(LEVEL_COLORS)], np.uint8), (len(p), 1))
@@ -292,7 +293,7 @@ def log_trace(
             col = colormap(pooled, "turbo")
         col[empty] = (90, 90, 90)  # no source voxel within the radius
         log(f"world/grid/L{k}", rr.Points3D(p, colors=col, radii=0.04 + 0.02 * k, labels=None, class_ids=None), len(p))
-        fused = trace.fused.levels[k][idx_t].reshape(p.shape[0], -1).detach().norm(dim=1).cpu().numpy()
+        fused = trace.fused.levels[k][idx_t].flatten(0, 1).detach().norm(dim=1).cpu().numpy()
         log(f"world/fused/L{k}", rr.Points3D(p, colors=colormap(fused, "plasma"), radii=0.04 + 0.02 * k), len(p))
 
     # -- detections with DADCS numbers

@@ -2,7 +2,9 @@
 
 FRAME is a point file, a folder of point files or a KITTI dataset root (as for ``workbench.inspect``). The server binds
 ``--host`` (127.0.0.1 by default: reach it from a laptop with ``ssh -L PORT:127.0.0.1:PORT host``) on ``--port``
-(``auto``: a free one), prints the URL and runs until Ctrl-C (or SIGTERM), then shuts the server down and exits 0.
+(``auto``: a free one; a busy port is refused, not moved), prints the URL and runs until Ctrl-C (or SIGTERM), then
+shuts the server down and exits 0. A host that is not loopback gets a warning: the server is reachable from other
+machines. IPv6 addresses work (``--host ::1``).
 ``--predictions DIR`` (KITTI result files ``<id>.txt``) feeds the false-positive browser, against the labels of a
 KITTI-layout dataset. See :mod:`workbench.viser_app` for the scene and the controls.
 """
@@ -10,13 +12,12 @@ KITTI-layout dataset. See :mod:`workbench.viser_app` for the scene and the contr
 from __future__ import annotations
 
 import argparse
-import ipaddress
-import signal
 import sys
 import threading
 from collections.abc import Sequence
 
-from detector.cli import ArgumentParser, UsageError, add_openpcdet_arguments, parse, run_guarded
+from detector.cli import ArgumentParser, UsageError, add_openpcdet_arguments, check_device, parse
+from workbench.process import exposure_warning, parse_host, resolve_port, run_cli, shielded
 
 __all__ = ["build_parser", "main"]
 
@@ -35,38 +36,32 @@ def build_parser() -> argparse.ArgumentParser:
     add_openpcdet_arguments(p)
     p.add_argument("--predictions", help="folder of KITTI result files <id>.txt for the false-positive browser")
     p.add_argument("--split", default="val", help="ImageSets split of a dataset root (default val; all = every frame)")
-    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind, IPv4 or IPv6 (default 127.0.0.1)")
     p.add_argument("--port", default="auto", help="port ('auto' = a free one)")
     p.add_argument("--max-points", type=int, default=120_000, help="input points shown per frame at most")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     return p
 
 
-def _port(value: str) -> int | None:
-    if value == "auto":
-        return None
-    if not value.isdigit() or not 0 < int(value) < 65536:
-        raise UsageError(f"--port must be 'auto' or 1-65535, got {value!r}")
-    return int(value)
-
-
 def main(argv: Sequence[str] | None = None, *, stop: threading.Event | None = None) -> int:
     """Entry point; returns the exit status. ``stop`` (tests) ends the serving loop like Ctrl-C does."""
     parser = build_parser()
     args = parse(parser, argv)
-    return run_guarded(parser.prog, lambda: _run(args, stop))
+    return run_cli(parser.prog, lambda: _run(args, stop))
 
 
 def _run(args: argparse.Namespace, stop: threading.Event | None) -> int:
     from workbench.viser_app import serve
 
-    try:
-        ipaddress.ip_address(args.host)
-    except ValueError:
-        raise UsageError(f"--host must be an IP address, got {args.host!r}") from None
-    port = _port(args.port)
+    # every check that needs neither the frames nor the model comes first, and the address is bound once to see
+    host = parse_host(args.host)
+    check_device(args.device)
     if args.max_points is not None and args.max_points < 1:
         raise UsageError(f"--max-points must be positive, got {args.max_points}")
+    port = resolve_port(args.port, "--port", host)  # 'auto': a free one; a number: bindable now, or one line
+    warning = exposure_warning(host)
+    if warning:
+        print(warning, file=sys.stderr, flush=True)
     try:
         app = serve(
             args.frame,
@@ -75,26 +70,27 @@ def _run(args: argparse.Namespace, stop: threading.Event | None) -> int:
             openpcdet_cfg=args.openpcdet_cfg,
             cfg_root=args.cfg_root,
             predictions=args.predictions,
-            host=args.host,
+            host=host,
             port=port,
             max_points=args.max_points,
             device=args.device,
             split=args.split,
         )
     except OSError as e:
-        raise UsageError(f"cannot serve on {args.host}:{args.port} ({e.strerror or e})") from None
-    print(f"serving the workbench at {app.url}  (Ctrl-C to stop)", flush=True)
-    done = stop or threading.Event()
-    if threading.current_thread() is threading.main_thread():  # SIGTERM (kill, systemd) shuts down as Ctrl-C does
-        signal.signal(signal.SIGTERM, lambda *_: done.set())
+        raise UsageError(f"cannot serve on {host}:{args.port} ({e.strerror or e})") from None
     try:
+        bound = f"[{host}]:{app.server.get_port()}" if ":" in host else f"{host}:{app.server.get_port()}"
+        note = f"bound to {bound}; Ctrl-C to stop" if warning else "Ctrl-C to stop"
+        print(f"serving the workbench at {app.url}  ({note})", flush=True)
+        done = stop or threading.Event()
         while not done.wait(timeout=1.0):  # sleeps; wakes once a second so Ctrl-C is handled promptly
             pass
-    except KeyboardInterrupt:
+    except KeyboardInterrupt:  # Ctrl-C, or SIGTERM/SIGHUP (a Terminated): the normal end of serving
         pass
     finally:
-        print("stopping the server", file=sys.stderr, flush=True)
-        app.stop()
+        with shielded():
+            print("stopping the server", file=sys.stderr, flush=True)
+            app.stop()
     return 0
 
 

@@ -42,6 +42,7 @@ import numpy as np
 import torch
 
 from detector.boxes import boxes_to_viser, corners
+from detector.cli import UsageError
 from detector.stages import Trace
 from workbench.rerun_log import CLASS_COLORS, STATUS_COLORS, FrameLabels, bev_image, colormap, pca_rgb
 
@@ -104,13 +105,31 @@ CHROMIUM_ARGS = (
 
 
 def start_server(host: str = "127.0.0.1", port: int | None = None) -> viser.ViserServer:
-    """A viser server on ``host`` (127.0.0.1 by default, not viser's all-interfaces default) and a free port unless one
-    is given."""
+    """A viser server on ``host`` (127.0.0.1 by default, not viser's all-interfaces default; IPv6 works) and a free
+    port unless one is given.
+
+    The address and port are bound once first (:func:`workbench.process.check_bindable`), because viser itself moves
+    on to the next port when one is busy and waits forever when none can be bound (an address that is not this
+    machine's); a server that still ends up elsewhere is stopped.
+
+    Raises:
+        UsageError: one line: the port is in use, the address is not one of this machine's, ...
+    """
     import viser
 
-    from workbench.inspect import free_port
+    from workbench.process import check_bindable, free_port, parse_host
 
-    return viser.ViserServer(host=host, port=free_port(host) if port is None else port, verbose=False)
+    host = parse_host(host)
+    if port is None:
+        port = free_port(host)
+    else:
+        check_bindable(host, port)
+    server = viser.ViserServer(host=host, port=port, verbose=False)
+    if server.get_port() != port:  # lost a race for the port: viser took the next one
+        bound = server.get_port()
+        server.stop()
+        raise UsageError(f"--port {port}: the port was taken by another program meanwhile (viser moved to {bound})")
+    return server
 
 
 class WorkbenchApp:
@@ -514,15 +533,10 @@ class WorkbenchApp:
 
     @property
     def url(self) -> str:
-        """Where to open the app."""
-        import ipaddress
+        """Where to open the app (a server bound to all interfaces is opened through loopback; IPv6 in brackets)."""
+        from workbench.process import url_host
 
-        host = self.server.get_host()
-        try:
-            unspecified = ipaddress.ip_address(host).is_unspecified  # bound to all interfaces: open it via loopback
-        except ValueError:
-            unspecified = False
-        return f"http://{'127.0.0.1' if unspecified else host}:{self.server.get_port()}"
+        return f"http://{url_host(self.server.get_host())}:{self.server.get_port()}"
 
     def layer_handles(self, name: str) -> list[Any]:
         """Scene handles of a layer group (see :data:`LAYERS`)."""
@@ -641,8 +655,8 @@ def fp_table_from_predictions(inputs: Sequence[Any], pred_dir: str) -> pd.DataFr
     rows = []
     for f in labelled:
         calib = read_calib(f.calib)
-        gt = labels_to_lidar(read_label(f.label), calib)
-        det = labels_to_lidar(preds.get(f.name, []), calib)
+        gt = labels_to_lidar(read_label(f.label), calib, where=str(f.label))
+        det = labels_to_lidar(preds.get(f.name, []), calib, where=f"predictions of frame {f.name}")
         scores = np.array([o.score for o in det.objects], np.float64)
         rows.append(
             fpa.FrameInput(f.name, gt.boxes, gt.names, det.boxes, det.names, scores, read_points(f.points).points)

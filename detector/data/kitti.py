@@ -15,6 +15,7 @@ user can point the tools at ``.../velodyne/000001.bin`` and get its labels for f
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,7 +23,18 @@ import numpy as np
 import torch
 
 from detector.boxes import boxes_camera_to_lidar
-from detector.data.io import Calibration, DataError, KittiObject, PointCloud, read_calib, read_label, read_points
+from detector.data.io import (
+    KITTI_POINT_DIRS,
+    Calibration,
+    DataError,
+    KittiObject,
+    PointCloud,
+    read_calib,
+    read_label,
+    read_points,
+    unknown_classes,
+    warn_unknown_classes,
+)
 
 __all__ = [
     "DatasetError",
@@ -33,6 +45,7 @@ __all__ = [
     "find_frame_files",
     "labels_to_lidar",
     "load_frame",
+    "unique_ids",
 ]
 
 
@@ -82,14 +95,26 @@ class KittiFrame:
         """The labels as LiDAR boxes (needs labels and calibration), or None."""
         if self.objects is None or self.calib is None:
             return None
-        return labels_to_lidar(self.objects, self.calib)
+        return labels_to_lidar(self.objects, self.calib, where=str(self.files.label))
 
 
-def labels_to_lidar(objects: list[KittiObject] | tuple[KittiObject, ...], calib: Calibration) -> LabelledBoxes:
-    """Convert label lines (camera frame) to LiDAR boxes exactly through the calibration; DontCare lines are dropped."""
+def labels_to_lidar(
+    objects: list[KittiObject] | tuple[KittiObject, ...], calib: Calibration, *, where: str = "labels"
+) -> LabelledBoxes:
+    """Convert label lines (camera frame) to LiDAR boxes exactly through the calibration; DontCare lines are dropped.
+
+    Lines of a class KITTI does not know (names are case-sensitive: ``car`` is not ``Car``) are kept as boxes (for
+    collision tests and drawing) and reported: one warning per new class name per process
+    (:func:`detector.data.io.warn_unknown_classes`, ``where`` names the file); the metrics ignore them like DontCare.
+
+    Raises:
+        CalibrationError: the calibration cannot be inverted (see :meth:`Calibration.lidar_from_rect`).
+    """
+    warn_unknown_classes(unknown_classes(o.type for o in objects), where)
     keep = tuple(o for o in objects if not o.is_dontcare)
     if not keep:
         return LabelledBoxes(np.zeros((0, 7), np.float32), (), ())
+    calib.lidar_from_rect()  # CalibrationError (not LinAlgError) for a singular transform built in code
     loc = np.array([o.location for o in keep], dtype=np.float64)
     dims = np.array([o.dimensions for o in keep], dtype=np.float64)
     ry = np.array([o.rotation_y for o in keep], dtype=np.float64)
@@ -105,7 +130,7 @@ def find_frame_files(points_path: str | os.PathLike[str]) -> FrameFiles:
     p = Path(points_path)
     stem = p.name.split(".")[0]
     label = calib = None
-    if p.parent.name in ("velodyne", "velodyne_reduced"):
+    if p.parent.name in KITTI_POINT_DIRS:
         base = p.parent.parent
         cand_l, cand_c = base / "label_2" / f"{stem}.txt", base / "calib" / f"{stem}.txt"
         label = cand_l if cand_l.is_file() else None
@@ -121,12 +146,58 @@ def load_frame(files: FrameFiles) -> KittiFrame:
     return KittiFrame(files.frame_id, cloud, objects, calib, files)
 
 
+def unique_ids(ids: Sequence[str], what: str) -> list[str]:
+    """``ids`` as a list, refusing a repeated id: a frame listed twice would be scored (and counted) twice.
+
+    Args:
+        ids: frame ids in the order given.
+        what: where they come from, for the message (e.g. ``"--ids"``).
+
+    Raises:
+        DatasetError: ``what``, the repeated id and its two positions (1-based).
+    """
+    first: dict[str, int] = {}
+    for pos, frame_id in enumerate(ids, start=1):
+        if frame_id in first:
+            raise DatasetError(f"{what}: frame id {frame_id!r} is repeated (positions {first[frame_id]} and {pos})")
+        first[frame_id] = pos
+    return list(ids)
+
+
+def _read_split(split_file: Path) -> list[str]:
+    """The ids of an ``ImageSets/<split>.txt`` file, one per line (blank lines skipped), each at most once."""
+    try:
+        text = split_file.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        text = "\0"
+    if "\0" in text:
+        raise DatasetError(f"{split_file}: not a text file (expected one frame id per line)")
+    ids: list[str] = []
+    first: dict[str, int] = {}
+    for lineno, line in enumerate(text.splitlines(), start=1):
+        frame_id = line.strip()
+        if not frame_id:
+            continue
+        if frame_id in first:
+            raise DatasetError(
+                f"{split_file}:{lineno}: frame id {frame_id!r} is repeated (first on line {first[frame_id]}); "
+                "a split lists each frame once"
+            )
+        first[frame_id] = lineno
+        ids.append(frame_id)
+    return ids
+
+
 class KittiDataset:
     """Index of a KITTI-layout dataset folder.
 
     Args:
         root: the folder holding ``training/`` (and ``ImageSets/``).
         split: an ``ImageSets/<split>.txt`` name, or ``"all"`` for every frame in the velodyne folder.
+
+    Raises:
+        DatasetError: no ``<part>/velodyne/`` folder, no such split, or a split file that is not text or lists a frame
+            id twice (the message names the file, the line and the id).
         part: ``"training"`` or ``"testing"``.
     """
 
@@ -147,7 +218,7 @@ class KittiDataset:
             if not split_file.is_file():
                 have = sorted(f.stem for f in (self.root / "ImageSets").glob("*.txt"))
                 raise DatasetError(f"{self.root}: no split {split!r} (ImageSets has: {', '.join(have) or 'nothing'})")
-            ids = [line.strip() for line in split_file.read_text().splitlines() if line.strip()]
+            ids = _read_split(split_file)
         self.ids: list[str] = ids
 
     def __len__(self) -> int:

@@ -138,7 +138,7 @@ def build_gt_database(dataset, class_names: tuple[str, ...], out_dir: str | os.P
     entries: dict[str, list[dict]] = {n: [] for n in class_names}
     chunks: dict[str, list[np.ndarray]] = {n: [] for n in class_names}
     offsets = dict.fromkeys(class_names, 0)
-    for fid in tqdm(dataset.ids, desc="gt database", unit="frame", disable=not progress):
+    for fid in tqdm(dataset.ids, desc="gt database", unit="frame", disable=None if progress else True):
         frame = dataset.frame(fid)
         gt = frame.gt()
         if gt is None or not len(gt.names):

@@ -59,6 +59,14 @@ class TrainDataset(Dataset):
     def __len__(self) -> int:
         return len(self.ds)
 
+    def check_frames(self, progress: bool = False) -> None:
+        """Read every frame of the split once (points, labels, calibration): a bad file then stops the run before it
+        starts, in one line naming the file, not hours into it (~35 ms a frame)."""
+        from tqdm.auto import tqdm
+
+        for fid in tqdm(self.ds.ids, desc="checking frames", unit="frame", disable=None if progress else True):
+            self.ds.frame(fid).gt()
+
     def set_epoch(self, epoch: int) -> None:
         """Augmentations of epoch ``epoch`` (the training loop calls this before each epoch)."""
         self.epoch = epoch

@@ -15,6 +15,11 @@ the end, ``model.safetensors`` (and ``iter_<N>.safetensors`` every ``--keep-ever
 continues from ``state.pt`` — refusing options that differ from ``train_config.json``, other than how often to save
 or validate — and reproduces the uninterrupted run exactly for a fixed seed: a sample's augmentation is seeded by
 (seed, epoch, index), the epoch order by (seed, epoch), and the RNGs of dropout and RoI sampling are restored.
+
+The data, the GT database and (with ``--resume``) the resume point are read before the run folder is touched; a run
+that stops (an error, Ctrl-C, SIGTERM) before its first resume point removes what it wrote (and the run folder, if it
+created it), so the folder holds either a resumable run or nothing of this one. A ``state.pt`` that cannot be read
+is a one-line error naming it.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ import csv
 import json
 import math
 import os
+import shutil
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, field
@@ -33,7 +39,7 @@ from torch import nn
 from torch.utils.data import DataLoader, DistributedSampler
 
 from detector.checkpoint import load_checkpoint, save_checkpoint
-from detector.cli import ArgumentParser, UsageError, parse, run_guarded
+from detector.cli import ArgumentParser, UsageError, check_device, check_output_folder, parse, run_guarded
 from detector.config import ConfigError, DetectorConfig, preset
 from detector.data.io import DataError, atomic_write
 from detector.model import PopRcnn
@@ -181,7 +187,10 @@ def train(
 
     dist = init_distributed(device)
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    if not Path(data).is_dir():
+        raise DataError(f"{data}: not a KITTI dataset folder (the data folder does not exist)")
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"{out}: the run folder exists and is not a folder")
     db = None
     if tc.augment.gt_sampling:
         db_path = Path(gt_database) if gt_database else Path(data) / "gt_database"
@@ -189,6 +198,7 @@ def train(
     dataset = TrainDataset(data, "train", cfg, tc.augment, tc.seed, db)
     if len(dataset) == 0:
         raise DataError(f"{data}: the train split has no frames")
+    dataset.check_frames(progress=progress and dist.main)
     per_epoch = iters_per_epoch(len(dataset), tc, dist.world)
     total = tc.iters if tc.iters is not None else tc.epochs * per_epoch
 
@@ -202,39 +212,39 @@ def train(
         if not state_path.is_file():
             raise UsageError(f"{out}: nothing to resume (no state.pt)")
         _check_resume_config(out, tc)
-        state = torch.load(state_path, map_location="cpu", weights_only=True)
+        state = _load_state(state_path)
         loaded = load_checkpoint(out / "last.safetensors", config=cfg)
         model.load_state_dict(loaded.state_dict())
-        opt.load_state_dict(state["optimizer"])
-        sched.load_state_dict(state["scheduler"])
-        start = int(state["iteration"])
-        torch.set_rng_state(state["torch_rng"][dist.rank])
-        gen.set_state(state["roi_rng"][dist.rank])
-    elif dist.main:
-        with atomic_write(out / "config.json", "w") as f:
-            f.write(cfg.to_json() + "\n")
-        with atomic_write(out / "train_config.json", "w") as f:
-            json.dump(asdict(tc), f, indent=2)
-    net: nn.Module = model
-    if dist.world > 1:
-        net = nn.parallel.DistributedDataParallel(
-            model, device_ids=[dist.device.index] if dist.device.type == "cuda" else None
-        )
-    model.train()
-    log_path = out / "train_log.csv"
+        start = _restore_state(state_path, state, opt, sched, gen, dist)
+    run = _RunFolder(out, keep=resume or not dist.main)
     log_file = None
-    if dist.main:
-        new = not log_path.exists() or not resume
-        if not new:
-            _truncate_log(log_path, start)
-        log_file = open(log_path, "w" if new else "a", newline="")
-        writer = csv.writer(log_file)
-        if new:
-            writer.writerow(["iteration", "epoch", "lr", *LOSS_TERMS, "seconds"])
-    bar = tqdm(total=total, initial=start, desc=f"train {cfg.name}", unit="it", disable=not (progress and dist.main))
-    it = start
-    done_here = 0
+    bar = None
+    finished = False
     try:
+        if not resume and dist.main:
+            with atomic_write(out / "config.json", "w") as f:
+                f.write(cfg.to_json() + "\n")
+            with atomic_write(out / "train_config.json", "w") as f:
+                json.dump(asdict(tc), f, indent=2)
+        net: nn.Module = model
+        if dist.world > 1:
+            net = nn.parallel.DistributedDataParallel(
+                model, device_ids=[dist.device.index] if dist.device.type == "cuda" else None
+            )
+        model.train()
+        log_path = out / "train_log.csv"
+        if dist.main:
+            new = not log_path.exists() or not resume
+            if not new:
+                _truncate_log(log_path, start)
+            log_file = open(log_path, "w" if new else "a", newline="")
+            writer = csv.writer(log_file)
+            if new:
+                writer.writerow(["iteration", "epoch", "lr", *LOSS_TERMS, "seconds"])
+        show = progress and dist.main
+        bar = tqdm(total=total, initial=start, desc=f"train {cfg.name}", unit="it", disable=not show)
+        it = start
+        done_here = 0
         while it < total:
             epoch, skip = divmod(it, per_epoch)
             for batch, gt in _batches(dataset, tc, dist, epoch, skip):
@@ -267,21 +277,94 @@ def train(
                 end_of_epoch = it % per_epoch == 0
                 if it % tc.checkpoint_every == 0 or end_of_epoch or it == total:
                     _save_state(model, opt, sched, gen, it, out, dist)
+                    run.saved = True
                 if tc.keep_every and it % tc.keep_every == 0 and dist.main:
                     save_checkpoint(model, out / f"iter_{it:06d}.safetensors")
                 if end_of_epoch and tc.val_every and (it // per_epoch) % tc.val_every == 0 and dist.main:
                     _validate(model, data, tc, out, it, dist)
                 if stop_after is not None and done_here >= stop_after:
+                    finished = True
                     return model
         if dist.main:
             save_checkpoint(model, out / "model.safetensors")
+        finished = True
         return model
     finally:
-        bar.close()
+        if bar is not None:
+            bar.close()
         if log_file is not None:
             log_file.close()
+        if not finished:
+            run.discard_unless_resumable()
         if dist.world > 1 and torch.distributed.is_initialized():
             torch.distributed.barrier()
+
+
+class _RunFolder:
+    """The run folder of one call: created on demand, and what this call wrote removed again if the call stops
+    before its first resume point (a fresh run then leaves nothing; ``keep`` for a resumed run and other ranks)."""
+
+    def __init__(self, out: Path, keep: bool) -> None:
+        self.out = out
+        self.keep = keep
+        self.saved = False
+        self.created: list[Path] = []
+        if keep:
+            return
+        p = Path(os.path.abspath(out))
+        missing = []
+        while not p.exists():
+            missing.append(p)
+            p = p.parent
+        self.before = set(os.listdir(out)) if out.is_dir() else set()
+        for d in reversed(missing):
+            d.mkdir()
+            self.created.append(d)
+
+    def discard_unless_resumable(self) -> None:
+        if self.keep or self.saved:
+            return
+        if self.created:
+            shutil.rmtree(self.created[0], ignore_errors=True)
+            return
+        for name in set(os.listdir(self.out)) - self.before:
+            p = self.out / name
+            if p.is_dir():
+                shutil.rmtree(p, ignore_errors=True)
+            else:
+                p.unlink(missing_ok=True)
+
+
+def _load_state(path: Path) -> dict:
+    """Read ``state.pt``; a truncated, corrupt or foreign file is a :class:`DataError` naming it."""
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # zip / unpickling / EOF errors of a damaged file
+        reason = (str(e).splitlines() or [type(e).__name__])[0]
+        raise DataError(
+            f"{path}: not a readable training state ({type(e).__name__}: {reason}); "
+            "restore it or start a new run folder"
+        ) from None
+    keys = ("iteration", "optimizer", "scheduler", "torch_rng", "roi_rng")
+    if not isinstance(state, dict) or any(k not in state for k in keys):
+        raise DataError(f"{path}: not a training state of detector.train (expected the keys {', '.join(keys)})")
+    return state
+
+
+def _restore_state(path: Path, state: dict, opt, sched, gen: torch.Generator, dist: Dist) -> int:
+    """Load the optimizer, schedule and RNG states; returns the iteration. A state that does not fit: DataError."""
+    try:
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        start = int(state["iteration"])
+        if len(state["torch_rng"]) != dist.world:
+            raise ValueError(f"saved by {len(state['torch_rng'])} processes, resumed with {dist.world}")
+        torch.set_rng_state(state["torch_rng"][dist.rank])
+        gen.set_state(state["roi_rng"][dist.rank])
+    except (ValueError, KeyError, IndexError, TypeError, RuntimeError) as e:
+        reason = (str(e).splitlines() or [type(e).__name__])[0]
+        raise DataError(f"{path}: does not fit this run ({reason})") from None
+    return start
 
 
 def _truncate_log(path: Path, last: int) -> None:
@@ -303,7 +386,12 @@ def _check_resume_config(out: Path, tc: TrainConfig) -> None:
     path = out / "train_config.json"
     if not path.is_file():
         raise UsageError(f"{out}: nothing to resume (no train_config.json)")
-    stored = json.loads(path.read_text())
+    try:
+        stored = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise DataError(f"{path}: not readable JSON ({e}); restore it or start a new run folder") from None
+    if not isinstance(stored, dict):
+        raise DataError(f"{path}: not a train_config.json of detector.train")
     now = json.loads(json.dumps(asdict(tc)))
     for key in sorted(set(stored) & set(now) - _FREE_ON_RESUME):
         if stored[key] != now[key]:
@@ -414,11 +502,19 @@ def main(argv: Sequence[str] | None = None) -> int:
             cfg = preset(args.preset)
         except ConfigError as e:
             raise UsageError(str(e)) from None
-        for name in ("batch_size", "workers", "checkpoint_every", "keep_every"):
-            if getattr(args, name) < (0 if name in ("workers", "keep_every") else 1):
+        for name in ("batch_size", "workers", "checkpoint_every", "keep_every", "val_every"):
+            if getattr(args, name) < (0 if name in ("workers", "keep_every", "val_every") else 1):
                 raise UsageError(f"--{name.replace('_', '-')} must be positive")
         if (args.epochs is not None and args.epochs < 1) or (args.iters is not None and args.iters < 1):
             raise UsageError("--epochs/--iters must be at least 1")
+        if not (math.isfinite(args.lr) and args.lr > 0):
+            raise UsageError(f"--lr must be a positive number, got {args.lr}")
+        if not (math.isfinite(args.weight_decay) and args.weight_decay >= 0):
+            raise UsageError(f"--weight-decay must be >= 0, got {args.weight_decay}")
+        if not Path(args.data).is_dir():
+            raise UsageError(f"--data {args.data}: the data folder does not exist (not a KITTI dataset folder)")
+        check_output_folder(args.out)
+        check_device(args.device)
         aug = AugmentConfig(gt_sampling=not args.no_gt_sampling)
         if args.no_augment:
             aug = AugmentConfig(gt_sampling=False, flip=False, rotation=0.0, scaling=(1.0, 1.0))
@@ -435,9 +531,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             val_every=args.val_every,
             augment=aug,
         )
-        if args.device.startswith("cuda") and not torch.cuda.is_available():
-            raise UsageError("--device cuda asked for, but no CUDA device is available")
-        train(cfg, args.data, args.out, tc, resume=args.resume, device=args.device, gt_database=args.gt_database)
+        try:
+            train(cfg, args.data, args.out, tc, resume=args.resume, device=args.device, gt_database=args.gt_database)
+        except KeyboardInterrupt as e:
+            if (Path(args.out) / "state.pt").is_file():  # a resume point was written: the run folder is kept
+                e.note = f"{args.out} keeps its last resume point; add --resume to continue"  # type: ignore[attr-defined]
+            raise
         if int(os.environ.get("RANK", "0")) == 0:
             print(f"wrote {Path(args.out) / 'model.safetensors'}")
         return 0

@@ -26,7 +26,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from detector.cli import ArgumentParser, UsageError, parse, run_guarded
+from detector.cli import ArgumentParser, UsageError, check_device, check_output_file, parse, run_guarded
 from detector.stages import PointBatch
 
 __all__ = ["main", "update_bn_stats"]
@@ -101,6 +101,8 @@ def open_bn_frames(args: Any) -> Iterator[PointBatch]:
         raise UsageError("--frames and --batch-size must be at least 1")
     if not str(args.out).endswith(".safetensors"):
         raise UsageError(f"{args.out}: --out must end in .safetensors")
+    check_output_file(args.out, "--out", create_parents=True)
+    check_device(args.device)
     return frame_batches(args.data, args.split, args.frames, args.batch_size, args.device)
 
 

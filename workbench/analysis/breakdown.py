@@ -44,6 +44,7 @@ __all__ = [
     "table_kitti_val",
     "table_range",
     "to_markdown",
+    "unknown_classes_note",
     "waymo_summary_table",
     "write_metrics_csv",
 ]
@@ -332,6 +333,27 @@ def compare_runs(tables: Mapping[str, pd.DataFrame], *, ranges: Sequence[str] = 
                 row["low_gt"] = bool(n_gt is not None and n_gt < MIN_RELIABLE_GT)
                 rows.append(row)
     return pd.DataFrame(rows)
+
+
+def unknown_classes_note(unknown: Mapping[str, Mapping[str, int]]) -> str:
+    """One Markdown line naming the label classes KITTI does not know, which the metrics ignored like DontCare.
+
+    Args:
+        unknown: ``{"gt": {name: count}, "pred": {name: count}}`` as in
+            :attr:`workbench.analysis.matching.EvalInputs.unknown_classes` (or ``KittiResult.unknown_classes``).
+
+    Returns:
+        ``""`` when there are none, else e.g. ``"**Ignored classes** (not KITTI classes; names are case-sensitive):
+        ground truth 'car' x3; predictions 'Vehicle' x12."``
+    """
+    parts = []
+    for key, what in (("gt", "ground truth"), ("pred", "predictions")):
+        counts = unknown.get(key, {})
+        if counts:
+            parts.append(f"{what} " + ", ".join(f"{name!r} x{n}" for name, n in sorted(counts.items())))
+    if not parts:
+        return ""
+    return "**Ignored classes** (not KITTI classes; names are case-sensitive): " + "; ".join(parts) + "."
 
 
 def to_markdown(df: pd.DataFrame) -> str:

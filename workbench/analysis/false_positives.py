@@ -14,6 +14,10 @@ the partial 3D adaptations that exist; none has a ΔAP oracle):
   ``< background_iou`` with every GT (also every detection in a frame without GT); **Both** — anything else (wrong class
   and mislocalised).
 * **Miss**: a GT of an evaluated class that no detection matched and that no Loc/Cls error can claim.
+* **Class names** are compared exactly (``car`` is not ``Car``). A GT of a class neither KITTI
+  (:data:`detector.data.io.KITTI_LABEL_CLASSES`) nor :attr:`ErrorConfig.classes` knows is left out like DontCare, a
+  detection of such a class is dropped like those of other classes; both are counted
+  (:attr:`FrameErrors.unknown_classes`, :func:`unknown_class_counts`) and warned about once.
 * **Oracle** (:func:`delta_ap`): fixing a type alone — Loc/Cls: the highest-scoring error on each unmatched GT becomes a
   TP (a Cls error takes the GT's class), the other errors of that type are removed; Dupe/Bkg/Both: those detections
   are removed; Miss: those GT leave the positive count. ``ΔAP = max(AP_fixed - AP, 0)``; ``All`` fixes every type at
@@ -42,6 +46,7 @@ import numpy as np
 import torch
 
 from detector.boxes import count_points_in_boxes, iou_3d, iou_bev
+from detector.data.io import KITTI_LABEL_CLASSES, unknown_classes, warn_unknown_classes
 from workbench.analysis.waymo_ap import mean_average_precision, range_bucket
 
 if TYPE_CHECKING:
@@ -63,6 +68,7 @@ __all__ = [
     "error_counts",
     "false_positive_table",
     "miss_table",
+    "unknown_class_counts",
 ]
 
 #: Status codes of a detection: TP, then the five false-positive types in TIDE's order of precedence.
@@ -152,6 +158,9 @@ class FrameErrors:
     pred_points: np.ndarray
     density: Mapping[str, np.ndarray] = field(default_factory=dict)
     points: np.ndarray | None = None
+    unknown_classes: Mapping[str, Mapping[str, int]] = field(default_factory=dict)
+    """``{"gt": {name: count}, "pred": {name: count}}``: lines of a class neither KITTI
+    (:data:`detector.data.io.KITTI_LABEL_CLASSES`, case-sensitive) nor :attr:`ErrorConfig.classes` knows, left out."""
 
     @property
     def is_miss(self) -> np.ndarray:
@@ -196,6 +205,12 @@ def attribute_frame(frame: FrameInput, config: ErrorConfig = ErrorConfig()) -> F
     """
     gt_boxes = np.asarray(frame.gt_boxes, np.float64).reshape(-1, 7)
     gt_names = np.asarray(list(frame.gt_names), dtype=object)
+    if len(gt_boxes) != len(gt_names):
+        raise ValueError(f"frame {frame.frame_id}: boxes, names and scores differ in length")
+    known = (*KITTI_LABEL_CLASSES, *config.classes)
+    unknown = {"gt": unknown_classes(gt_names.tolist(), known), "pred": unknown_classes(frame.pred_names, known)}
+    gt_keep = np.array([n in known for n in gt_names], dtype=bool)  # an unknown class is ignored like DontCare
+    gt_boxes, gt_names = gt_boxes[gt_keep], gt_names[gt_keep]
     keep = np.array([n in config.classes for n in frame.pred_names], dtype=bool)
     pred_boxes = np.asarray(frame.pred_boxes, np.float64).reshape(-1, 7)[keep]
     pred_names = np.asarray(list(frame.pred_names), dtype=object)[keep]
@@ -280,6 +295,7 @@ def attribute_frame(frame: FrameInput, config: ErrorConfig = ErrorConfig()) -> F
         pred_points=_points_in(frame.points, pred_boxes),
         density=density,
         points=frame.points,
+        unknown_classes=unknown,
     )
 
 
@@ -297,7 +313,21 @@ def attribute_frames(
     for f in tqdm(frames, desc="attribute", total=total, disable=None if progress else True, unit="frame"):
         fe = attribute_frame(f, config)
         out.append(FrameErrors(**{**fe.__dict__, "points": None}))
+    totals = unknown_class_counts(out)
+    for key, what in (("gt", "ground truth"), ("pred", "detections")):
+        warn_unknown_classes(totals[key], f"{what} of {len(out)} frames")
     return out
+
+
+def unknown_class_counts(frames: Iterable[FrameErrors]) -> dict[str, dict[str, int]]:
+    """``{"gt": {name: count}, "pred": {name: count}}`` over frames: the classes neither KITTI nor the config knows,
+    which the attribution ignored (ground truth like DontCare; detections like those of other classes)."""
+    out: dict[str, dict[str, int]] = {"gt": {}, "pred": {}}
+    for fe in frames:
+        for key in ("gt", "pred"):
+            for name, n in fe.unknown_classes.get(key, {}).items():
+                out[key][name] = out[key].get(name, 0) + n
+    return {k: dict(sorted(v.items())) for k, v in out.items()}
 
 
 # ----------------------------------------------------------------------------------------------------------------------

@@ -7,7 +7,10 @@ in `../shared/reference/EVALUATION.md` §1), step by step:
   a Van for Car, a Person_sitting for Pedestrian, or a box failing the level's height/occlusion/truncation limits,
   ``height <= MIN_HEIGHT``) or -1 (another class, skipped); each detection gets ``ignored_det`` 1 when its 2D box is
   shorter than ``MIN_HEIGHT`` (whatever its class, *before* the class test), else 0 for the class and -1 otherwise.
-  ``DontCare`` lines become the frame's don't-care regions.
+  ``DontCare`` lines become the frame's don't-care regions. Class names are compared exactly: the official script
+  lower-cases them, here ``car`` is not ``Car`` but a class KITTI does not know, and such lines (ground truth or
+  predictions, :attr:`workbench.analysis.matching.ObjectTable.unknown`) are ignored like DontCare (a ground truth of
+  an unknown class is a don't-care region) and reported in :attr:`KittiResult.unknown_classes`.
 * ``compute_statistics`` (§1.4): ground truths in file order, each taking a free detection with overlap
   ``> min_overlap``; in the threshold pass the highest-scoring one (first index on ties), in the PR pass at score
   threshold ``t`` the highest-overlap valid one, else the first ignored one, among detections scoring ``>= t``.
@@ -28,7 +31,8 @@ GPU kernel (§1.7) is not reproduced, so ground truth used as predictions scores
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
@@ -82,7 +86,7 @@ MIN_OVERLAPS: dict[str, dict[str, dict[str, float]]] = {
     },
 }
 
-_ALIASES = {"car": "van", "pedestrian": "person_sitting"}  # class -> the class ignored (not FP) when evaluating it
+_ALIASES = {"Car": "Van", "Pedestrian": "Person_sitting"}  # class -> the class ignored (not FP) when evaluating it
 
 
 @dataclass(frozen=True, eq=False)
@@ -137,6 +141,8 @@ class KittiResult:
     """All curves of one evaluation."""
 
     curves: tuple[KittiCurve, ...]
+    unknown_classes: Mapping[str, Mapping[str, int]] = field(default_factory=dict)
+    """``{"gt": {name: count}, "pred": {name: count}}`` of the classes KITTI does not know, ignored like DontCare."""
 
     def get(self, metric: str, category: str, difficulty: str, overlap_set: str = "strict") -> KittiCurve:
         """The curve of one cell (KeyError if it was not evaluated)."""
@@ -178,15 +184,16 @@ def clean_data(inputs: EvalInputs, category: str, difficulty: int) -> tuple[np.n
 
     Args:
         inputs: the split.
-        category: a class of :data:`ALL_CLASSES` (compared case-insensitively, as the official tool does).
+        category: a class of :data:`ALL_CLASSES` (compared exactly: ``car`` is not ``Car``).
         difficulty: 0 Easy, 1 Moderate, 2 Hard.
 
     Returns:
-        ``(ignored_gt (G,), ignored_det (P,), num_valid_gt, dontcare (G,) bool)``.
+        ``(ignored_gt (G,), ignored_det (P,), num_valid_gt, dontcare (G,) bool)``; ``dontcare`` marks the DontCare
+        lines and the lines of classes KITTI does not know.
     """
-    cls = category.lower()
+    cls = category
     gt, pred = inputs.gt, inputs.pred
-    g_name = gt.name_lower
+    g_name = gt.name.astype(str)
     valid_class = np.where(g_name == cls, 1, -1)
     if cls in _ALIASES:
         valid_class = np.where(g_name == _ALIASES[cls], 0, valid_class)
@@ -200,11 +207,15 @@ def clean_data(inputs: EvalInputs, category: str, difficulty: int) -> tuple[np.n
         (valid_class == 1) & ~ignore, 0, np.where((valid_class == 0) | (ignore & (valid_class == 1)), 1, -1)
     ).astype(np.int64)
     d_height = np.abs(pred.bbox[:, 3] - pred.bbox[:, 1])
-    ignored_det = np.where(d_height < MIN_HEIGHT[difficulty], 1, np.where(pred.name_lower == cls, 0, -1)).astype(
+    ignored_det = np.where(d_height < MIN_HEIGHT[difficulty], 1, np.where(pred.name.astype(str) == cls, 0, -1)).astype(
         np.int64
     )
-    dontcare = gt.name.astype(str) == "DontCare"
-    return ignored_gt, ignored_det, int((ignored_gt == 0).sum()), dontcare
+    return ignored_gt, ignored_det, int((ignored_gt == 0).sum()), _dontcare_rows(inputs)
+
+
+def _dontcare_rows(inputs: EvalInputs) -> np.ndarray:
+    """(G,) bool: the ground-truth don't-care regions, DontCare lines and lines of a class KITTI does not know."""
+    return (inputs.gt.name.astype(str) == "DontCare") | inputs.gt.unknown
 
 
 @dataclass(frozen=True, eq=False)
@@ -345,7 +356,8 @@ def evaluate_kitti(
         progress: show a progress bar over the cells.
 
     Returns:
-        A :class:`KittiResult` (``curve.ap_r40``, ``curve.ap_r11`` in percent).
+        A :class:`KittiResult` (``curve.ap_r40``, ``curve.ap_r11`` in percent; ``unknown_classes`` counts the lines
+        of classes KITTI does not know, which take no part but as don't-care regions).
     """
     from tqdm.auto import tqdm
 
@@ -358,21 +370,20 @@ def evaluate_kitti(
     aos_on = _auto_aos(inputs) if compute_aos is None else compute_aos
     # Only ground truths of an evaluated class (or its ignored alias) ever match; each needs only the pairs above the
     # lowest overlap threshold its classes use.
-    names = inputs.gt.name_lower
+    names = inputs.gt.name.astype(str)
     pairs = {}
     for m in metrics:
         gt_floor = np.full(len(names), np.inf)
         for c in categories:
             lo = min(MIN_OVERLAPS[s][m][c] for s in overlap_sets)
-            mask = (names == c.lower()) | (names == _ALIASES.get(c.lower(), c.lower()))
+            mask = (names == c) | (names == _ALIASES.get(c, c))
             gt_floor[mask] = np.minimum(gt_floor[mask], lo)
         pairs[m] = _pairs(inputs, m, gt_floor)
     curves = []
     cache: dict[tuple, tuple] = {}
     cells = [(c, d, m, s) for c in categories for d in range(3) for m in metrics for s in overlap_sets]
     prepared: dict[tuple[str, int], tuple] = {}
-    dontcare = inputs.gt.name.astype(str) == "DontCare"
-    dc = _dontcare_cover(inputs, dontcare) if "bbox" in metrics else None
+    dc = _dontcare_cover(inputs, _dontcare_rows(inputs)) if "bbox" in metrics else None
     for c, d, m, s in tqdm(cells, desc="KITTI AP", disable=None if progress else True, unit="cell"):
         if (c, d) not in prepared:
             prepared[(c, d)] = clean_data(inputs, c, d)[:3]
@@ -408,4 +419,4 @@ def evaluate_kitti(
                 aos=arrays[2] if len(arrays) > 2 else None,
             )
         )
-    return KittiResult(tuple(curves))
+    return KittiResult(tuple(curves), inputs.unknown_classes)

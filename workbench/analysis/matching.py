@@ -39,7 +39,7 @@ import numpy as np
 import torch
 
 from detector.boxes import count_points_in_boxes, iou_3d, iou_bev
-from detector.data.io import Calibration, KittiObject
+from detector.data.io import KITTI_LABEL_CLASSES, Calibration, KittiObject, unknown_classes, warn_unknown_classes
 from detector.data.kitti import labels_to_lidar
 
 __all__ = [
@@ -116,8 +116,16 @@ class ObjectTable:
 
     @cached_property
     def name_lower(self) -> np.ndarray:
-        """Lower-cased names (the official evaluation compares classes case-insensitively); computed once."""
+        """Lower-cased names; computed once. The metrics compare names exactly (``car`` is not ``Car``, see
+        :attr:`unknown`); this column is for display and diagnostics only."""
         return np.char.lower(self.name.astype(str)) if len(self) else self.name.astype(str)
+
+    @cached_property
+    def unknown(self) -> np.ndarray:
+        """(N,) bool: the row's class is not a KITTI class (:data:`detector.data.io.KITTI_LABEL_CLASSES`, exact,
+        case-sensitive). The metrics ignore such rows like DontCare and report them
+        (:attr:`EvalInputs.unknown_classes`)."""
+        return ~np.isin(self.name.astype(str), KITTI_LABEL_CLASSES) if len(self) else np.zeros(0, bool)
 
     @classmethod
     def empty(cls) -> ObjectTable:
@@ -217,6 +225,15 @@ class EvalInputs:
         """Number of frames."""
         return len(self.frame_ids)
 
+    @cached_property
+    def unknown_classes(self) -> dict[str, dict[str, int]]:
+        """``{"gt": {name: count}, "pred": {name: count}}`` of the classes KITTI does not know (case-sensitive); the
+        metrics ignore those rows like DontCare."""
+        return {
+            "gt": unknown_classes(self.gt.name.astype(str).tolist()),
+            "pred": unknown_classes(self.pred.name.astype(str).tolist()),
+        }
+
 
 @dataclass(frozen=True)
 class FrameRecord:
@@ -233,11 +250,11 @@ class FrameRecord:
     """(P, 3+) LiDAR points, needed for the points-per-box LEVEL rule."""
 
 
-def _lidar_boxes(objects: Sequence[KittiObject], calib: Calibration) -> np.ndarray:
+def _lidar_boxes(objects: Sequence[KittiObject], calib: Calibration, where: str) -> np.ndarray:
     out = np.full((len(objects), 7), np.nan)
     keep = [i for i, o in enumerate(objects) if not o.is_dontcare]
     if keep:
-        out[keep] = labels_to_lidar([objects[i] for i in keep], calib).boxes.astype(np.float64)
+        out[keep] = labels_to_lidar([objects[i] for i in keep], calib, where=where).boxes.astype(np.float64)
     return out
 
 
@@ -248,6 +265,9 @@ def build_inputs(frames: Iterable[FrameRecord], *, progress: bool = False, total
     boxes come from :func:`detector.data.kitti.labels_to_lidar` (exact through the calibration); point counts from
     :func:`detector.boxes.count_points_in_boxes` on the frame's own cloud. When any frame lacks a calibration the
     tables carry no LiDAR boxes (Waymo-style metrics then refuse to run); when any lacks points, no point counts.
+    Classes KITTI does not know (names are case-sensitive) are kept as rows, warned about once per class name
+    (:func:`detector.data.io.warn_unknown_classes`) and counted in :attr:`EvalInputs.unknown_classes`; the metrics
+    ignore them like DontCare.
     """
     from tqdm.auto import tqdm
 
@@ -265,9 +285,9 @@ def build_inputs(frames: Iterable[FrameRecord], *, progress: bool = False, total
         if not have_calib:
             continue
         assert r.calib is not None
-        g = _lidar_boxes(r.gt, r.calib)
+        g = _lidar_boxes(r.gt, r.calib, f"frame {r.frame_id} ground truth")
         gt_boxes.append(g)
-        pred_boxes.append(_lidar_boxes(r.pred, r.calib))
+        pred_boxes.append(_lidar_boxes(r.pred, r.calib, f"frame {r.frame_id} predictions"))
         if have_points:
             assert r.points is not None
             c = np.full(len(r.gt), -1, np.int64)
@@ -286,7 +306,10 @@ def build_inputs(frames: Iterable[FrameRecord], *, progress: bool = False, total
     else:
         gt, pred = _with(gt, boxes_lidar=None), _with(pred, boxes_lidar=None)
     num_points = (np.concatenate(counts) if counts else np.zeros(0, np.int64)) if have_points else None
-    return EvalInputs(tuple(ids), _with(gt, num_points=num_points), _with(pred, num_points=None))
+    inputs = EvalInputs(tuple(ids), _with(gt, num_points=num_points), _with(pred, num_points=None))
+    for key, what in (("gt", "ground truth"), ("pred", "predictions")):
+        warn_unknown_classes(inputs.unknown_classes[key], f"{what} of {len(ids)} frames")
+    return inputs
 
 
 def _with(table: ObjectTable, **changes: object) -> ObjectTable:

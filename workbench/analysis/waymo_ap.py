@@ -23,17 +23,21 @@ The protocol of the Waymo Open Dataset metrics (`../shared/reference/EVALUATION.
   recall is 0; then :func:`mean_average_precision`, the 2021+ ``ComputeMeanAveragePrecision`` (envelope, gaps wider
   than 0.05 filled, r = 0 entry overridden, trapezoid rule; no sentinel at r = 1).
 * **Categories**: Vehicle = KITTI ``Car`` (``vehicle_names`` can add Van/Truck), Pedestrian, Cyclist; other classes and
-  DontCare take no part. No no-label zones exist in KITTI-layout data, so every unmatched prediction is an FP.
+  DontCare take no part. Names are compared exactly: ``car`` is a class KITTI does not know and takes no part either
+  (counted in :attr:`workbench.analysis.matching.EvalInputs.unknown_classes`, which :class:`WaymoResult` carries).
+  No no-label zones exist in KITTI-layout data, so every unmatched prediction is an FP.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
 
+from detector.data.io import KITTI_LABEL_CLASSES
 from workbench.analysis.matching import (
     EvalInputs,
     connected_components,
@@ -120,6 +124,8 @@ class WaymoResult:
     gt_matched: np.ndarray
     """(G',) bool: matched in the OBJECT_TYPE shard at cutoff 0 (every prediction)."""
     range_mode: str
+    unknown_classes: Mapping[str, Mapping[str, int]] = field(default_factory=dict)
+    """``{"gt": {name: count}, "pred": {name: count}}`` of the classes KITTI does not know (they take no part)."""
 
     def get(self, category: str, level: str, range_: str = "all") -> WaymoCurve:
         """The curve of one shard (KeyError if absent)."""
@@ -179,11 +185,13 @@ def mean_average_precision(precisions: np.ndarray, recalls: np.ndarray) -> float
     return float(sum(0.5 * (pr[i - 1][1] - pr[i][1]) * (pr[i - 1][0] + pr[i][0]) for i in range(1, len(pr))))
 
 
-def _category_of(names_lower: np.ndarray, vehicle_names: tuple[str, ...]) -> np.ndarray:
-    out = np.full(len(names_lower), "", dtype=object)
-    out[np.isin(names_lower, [v.lower() for v in vehicle_names])] = "Car"
-    out[names_lower == "pedestrian"] = "Pedestrian"
-    out[names_lower == "cyclist"] = "Cyclist"
+def _category_of(names: np.ndarray, vehicle_names: tuple[str, ...]) -> np.ndarray:
+    """The category of each name, compared exactly (``car`` is not ``Car``); ``""`` for every other class."""
+    names = np.asarray(names).astype(str)
+    out = np.full(len(names), "", dtype=object)
+    out[np.isin(names, list(vehicle_names))] = "Car"
+    out[names == "Pedestrian"] = "Pedestrian"
+    out[names == "Cyclist"] = "Cyclist"
     return out
 
 
@@ -278,8 +286,11 @@ def evaluate_waymo(
         raise ValueError("Waymo-style metrics need LiDAR boxes and per-box point counts (calibration and points)")
     if range_mode not in ("3d", "bev"):
         raise ValueError(f"range_mode must be '3d' or 'bev', got {range_mode!r}")
-    g_cat = _category_of(gt.name_lower, vehicle_names)
-    p_cat = _category_of(pred.name_lower, vehicle_names)
+    unknown = [v for v in vehicle_names if v not in KITTI_LABEL_CLASSES]
+    if unknown:
+        raise ValueError(f"vehicle_names: {unknown[0]!r} is not a KITTI class ({', '.join(KITTI_LABEL_CLASSES)})")
+    g_cat = _category_of(gt.name, vehicle_names)
+    p_cat = _category_of(pred.name, vehicle_names)
     g_keep = (g_cat != "") & (gt.num_points > 0)
     p_keep = p_cat != ""
     g_rows, p_rows = np.flatnonzero(g_keep), np.flatnonzero(p_keep)
@@ -357,6 +368,7 @@ def evaluate_waymo(
         gt_num_points=gt.num_points[g_rows],
         gt_matched=matched_all[g_rows],
         range_mode=range_mode,
+        unknown_classes=inputs.unknown_classes,
     )
 
 

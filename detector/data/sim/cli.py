@@ -7,9 +7,11 @@ Usage::
 
 Writes ``DIR/training/{velodyne,label_2,calib,sim_info}/<id>.*``, ``DIR/ImageSets/{train,val}.txt`` and
 ``DIR/sim_config.json`` (formats in :mod:`detector.data.sim.dataset`). Frames already complete are skipped, so a run can
-be resumed or extended; the same seed gives byte-identical files whatever the number of workers. Bad arguments (negative
-counts, an output folder that cannot be written, an unknown preset, a folder holding a dataset made with other
-settings) print one line on stderr and exit with status 2.
+be resumed with the same parameters; the same seed gives byte-identical files whatever the number of workers. Bad
+arguments (negative or absurd counts: at most 1,000,000 frames and 256 workers, an output folder that cannot be
+written, an unknown preset, a folder holding a dataset made with other parameters — ``--frames``, ``--split-val``,
+``--seed``, ``--preset`` or the preset's settings, checked against ``sim_config.json``) print one line on stderr and
+exit with status 2 before anything is written.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from detector.cli import ArgumentParser, UsageError, parse, run_guarded
 __all__ = ["main"]
 
 PRESET_NAMES = ("kitti", "waymo", "hdl32")
+MAX_WORKERS = 256
 
 
 def _writable_dir(path: Path) -> None:
@@ -50,14 +53,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parse(parser, argv)
 
     def body() -> int:
+        from detector.data.sim.dataset import MAX_FRAMES
+
         if args.frames < 0:
             raise UsageError(f"--frames must be >= 0, got {args.frames}")
+        if args.frames > MAX_FRAMES:
+            raise UsageError(f"--frames must be at most {MAX_FRAMES:,}, got {args.frames:,}")
         if args.seed < 0:
             raise UsageError(f"--seed must be >= 0, got {args.seed}")
         if not 0.0 <= args.split_val <= 1.0:
             raise UsageError(f"--split-val must be in [0, 1], got {args.split_val}")
-        if args.workers < 1:
-            raise UsageError(f"--workers must be >= 1, got {args.workers}")
+        if not 1 <= args.workers <= MAX_WORKERS:
+            raise UsageError(f"--workers must be in [1, {MAX_WORKERS}], got {args.workers}")
         out = Path(args.out)
         _writable_dir(out)
         from detector.data.sim.dataset import dataset_preset, write_dataset
@@ -74,6 +81,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             )
         except ValueError as e:
             raise UsageError(str(e)) from None
+        except KeyboardInterrupt as e:
+            # the frames written so far are complete files (each written atomically): resuming is a feature here
+            e.note = f"{out} holds the frames completed so far; the same command resumes"  # type: ignore[attr-defined]
+            raise
         except OSError as e:
             raise UsageError(f"writing {out} failed: {e.strerror or e}") from None
         print(

@@ -48,7 +48,11 @@ are well defined, and the range breakdowns (``[0, 30)``, ``[30, 50)``, ``[50, in
 distance of the box centre as in Waymo's RANGE breakdown (`../shared/reference/EVALUATION.md` §1, §2.2, §2.6).
 
 Dataset layout (:func:`write_dataset`): ``ROOT/training/{velodyne,label_2,calib,sim_info}/<id>.*``,
-``ROOT/ImageSets/{train,val}.txt`` and ``ROOT/sim_config.json`` (the settings; a resumed run must use the same).
+``ROOT/ImageSets/{train,val}.txt`` and ``ROOT/sim_config.json``: the parameters (``preset``, ``seed``, ``frames``,
+``split_val``) and the preset's full settings. A run on a folder holding a dataset resumes it only with exactly those
+parameters; any other value (fewer or more frames, another val share, seed or preset) is refused, naming the first
+that differs, because it would rewrite the splits of (or orphan frames in) the existing dataset. Records written
+before ``frames``/``split_val`` were stored are checked against the ``ImageSets`` files instead.
 """
 
 from __future__ import annotations
@@ -74,6 +78,7 @@ from detector.data.sim.scene import Scene, SceneConfig, SceneObject, generate_sc
 from detector.data.sim.sensor import SensorConfig, hdl32e, hdl64e, waymo_top
 
 __all__ = [
+    "MAX_FRAMES",
     "PRESETS",
     "SimConfig",
     "SimFrame",
@@ -93,6 +98,8 @@ __all__ = [
 
 INFO_FORMAT = "pop-rcnn-sim-info/1"
 CONFIG_FORMAT = "pop-rcnn-sim-config/1"
+#: Most frames a dataset may have (ids are six digits; the split alone holds one key per frame in memory).
+MAX_FRAMES = 1_000_000
 NEAR_PLANE_M = 0.1
 
 
@@ -452,26 +459,97 @@ def split_ids(num_frames: int, seed: int, val_fraction: float) -> tuple[list[str
     return [f for i, f in enumerate(ids) if i not in val], [f for i, f in enumerate(ids) if i in val]
 
 
-def _config_record(config: SimConfig, seed: int) -> dict[str, object]:
-    return {"format": CONFIG_FORMAT, "preset": config.name, "seed": int(seed), "config": config.to_dict()}
+def _config_record(
+    config: SimConfig, seed: int, num_frames: int | None = None, val_fraction: float | None = None
+) -> dict[str, object]:
+    rec: dict[str, object] = {"format": CONFIG_FORMAT, "preset": config.name, "seed": int(seed)}
+    if num_frames is not None:
+        rec["frames"] = int(num_frames)
+    if val_fraction is not None:
+        rec["split_val"] = float(val_fraction)
+    rec["config"] = config.to_dict()
+    return rec
 
 
-def check_config(root: Path, config: SimConfig, seed: int) -> None:
-    """Raise ``ValueError`` if ``root`` holds a dataset generated with other settings."""
+#: The parameters a resumed run must repeat, in the order they are checked: record key, option, what it is.
+_PARAMETERS = (
+    ("preset", "--preset", "preset"),
+    ("seed", "--seed", "seed"),
+    ("frames", "--frames", "number of frames"),
+    ("split_val", "--split-val", "val share"),
+)
+
+
+def _same(key: str, stored: object, given: object) -> bool:
+    if key != "split_val":
+        return stored == given
+    try:
+        return float(stored) == float(given)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        return False
+
+
+def _refuse(root: Path, what: str, flag: str, stored: object, given: object, where: str) -> ValueError:
+    return ValueError(
+        f"{root} holds a dataset generated with another {what}: {flag} {stored} ({where}), {flag} {given} given; "
+        "rerun with the same parameters to resume it, or use a fresh --out"
+    )
+
+
+def _read_split(path: Path) -> list[str] | None:
+    try:
+        return [line.strip() for line in path.read_text(encoding="utf-8").splitlines() if line.strip()]
+    except (OSError, UnicodeDecodeError):
+        return None
+
+
+def _check_legacy_splits(root: Path, num_frames: int, seed: int, val_fraction: float) -> None:
+    """A record without ``frames``/``split_val``: compare the ``ImageSets`` files with what this run would write."""
+    train = _read_split(root / "ImageSets" / "train.txt")
+    val = _read_split(root / "ImageSets" / "val.txt")
+    if train is None or val is None:
+        return  # an interrupted first run: the splits were not written yet
+    stored_n = len(train) + len(val)
+    if stored_n != num_frames:
+        raise _refuse(root, "number of frames", "--frames", stored_n, num_frames, "ImageSets/train.txt + val.txt")
+    new_train, new_val = split_ids(num_frames, seed, val_fraction)
+    if new_val != val or new_train != train:
+        share = f"{len(val) / stored_n:.4g}" if stored_n else "?"
+        raise _refuse(
+            root, "val share", "--split-val", share, val_fraction, f"{len(val)} of {stored_n} in ImageSets/val.txt"
+        )
+
+
+def check_config(
+    root: Path, config: SimConfig, seed: int, num_frames: int | None = None, val_fraction: float | None = None
+) -> None:
+    """Raise ``ValueError`` if ``root`` holds a dataset generated with other parameters or settings.
+
+    The message names the first parameter that differs (preset, seed, frames, val share, then the settings) with the
+    stored and the given value. ``num_frames`` / ``val_fraction`` None: not checked.
+    """
     path = root / "sim_config.json"
     if not path.is_file():
         return
     try:
         old = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as e:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise ValueError(f"{path}: unreadable ({e}); remove it or use a fresh --out") from None
-    new = _config_record(config, seed)
-    if old != new:
-        what = "seed" if old.get("seed") != seed else ("preset" if old.get("preset") != config.name else "settings")
+    if not isinstance(old, dict):
+        raise ValueError(f"{path}: not a sim_config.json of detector.data.sim; remove it or use a fresh --out")
+    given = {"preset": config.name, "seed": int(seed), "frames": num_frames, "split_val": val_fraction}
+    for key, flag, what in _PARAMETERS:
+        if given[key] is None or key not in old:
+            continue
+        if not _same(key, old[key], given[key]):
+            raise _refuse(root, what, flag, old[key], given[key], "sim_config.json")
+    if old.get("format") != CONFIG_FORMAT or old.get("config") != config.to_dict():
         raise ValueError(
-            f"{root} holds a dataset generated with another {what} "
-            f"(preset {old.get('preset')!r}, seed {old.get('seed')!r}); use a fresh --out to generate a new one"
+            f"{root} holds a dataset generated with other settings of preset {old.get('preset')!r} (another sensor "
+            "or scene in sim_config.json, e.g. from another version); use a fresh --out to generate a new one"
         )
+    if num_frames is not None and val_fraction is not None and ("frames" not in old or "split_val" not in old):
+        _check_legacy_splits(root, num_frames, seed, val_fraction)
 
 
 def _generate_one(args: tuple[str, SimConfig, int, int]) -> str:
@@ -491,12 +569,12 @@ def write_dataset(
 ) -> dict[str, int]:
     """Write (or complete) a KITTI-layout dataset of ``num_frames`` simulated frames.
 
-    Frames already complete (:func:`frame_is_complete`) are skipped, so an interrupted run resumes where it stopped;
-    ``ImageSets`` and ``sim_config.json`` are rewritten at the end.
+    Frames already complete (:func:`frame_is_complete`) are skipped, so an interrupted run resumes where it stopped
+    (with the same parameters: :func:`check_config`); ``sim_config.json`` is written first, ``ImageSets`` at the end.
 
     Args:
         root: dataset folder (created).
-        num_frames: frames ``000000 .. num_frames-1``.
+        num_frames: frames ``000000 .. num_frames-1`` (at most :data:`MAX_FRAMES`).
         seed: dataset seed (non-negative).
         config: the preset.
         val_fraction: share of frames in ``ImageSets/val.txt``.
@@ -507,24 +585,24 @@ def write_dataset(
         ``{"generated": n, "skipped": m}``.
 
     Raises:
-        ValueError: bad arguments, or ``root`` holds a dataset generated with other settings.
+        ValueError: bad arguments, or ``root`` holds a dataset generated with other parameters or settings.
     """
     from tqdm.auto import tqdm
 
-    if num_frames < 0:
-        raise ValueError(f"number of frames must be >= 0, got {num_frames}")
+    if not 0 <= num_frames <= MAX_FRAMES:
+        raise ValueError(f"number of frames must be in [0, {MAX_FRAMES}], got {num_frames}")
     if seed < 0:
         raise ValueError(f"seed must be >= 0, got {seed}")
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     train, val = split_ids(num_frames, seed, val_fraction)
     root = Path(root)
-    check_config(root, config, seed)
+    check_config(root, config, seed, num_frames, val_fraction)
     for sub in _SUBDIRS:
         (root / "training" / sub).mkdir(parents=True, exist_ok=True)
     (root / "ImageSets").mkdir(parents=True, exist_ok=True)
     with atomic_write(root / "sim_config.json", "w") as f:
-        f.write(_json_text(_config_record(config, seed)))
+        f.write(_json_text(_config_record(config, seed, num_frames, val_fraction)))
     todo = [i for i in range(num_frames) if not frame_is_complete(root, f"{i:06d}")]
     bar = tqdm(total=len(todo), desc=f"sim {config.name}", unit="frame", disable=None if progress else True)
     try:
@@ -537,7 +615,7 @@ def write_dataset(
             from concurrent.futures import ProcessPoolExecutor
 
             ctx = mp.get_context("spawn")
-            with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+            with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=ctx) as pool:
                 jobs = [(str(root), config, seed, i) for i in todo]
                 for _ in pool.map(_generate_one, jobs, chunksize=max(1, len(jobs) // (8 * workers))):
                     bar.update(1)
