@@ -102,7 +102,12 @@ def _bad_inputs(tmp: Path) -> dict[str, tuple[list[str], str]]:
     value.parent.mkdir()
     shutil.copy(VR / "kitti_dataset.yaml", value.parent)
     value.write_text(YAML.read_text().replace("NAME: VoxelBackBone8x", "NAME: PillarBackBone"))
+    nan = tmp / "nan.pth"
+    state = torch.load(CKPT, map_location="cpu", weights_only=True)
+    state["model_state"]["roi_head.shared_fc_layer.4.weight"][0, 0] = float("nan")
+    torch.save(state, nan)
     return {
+        "NaN weights": ([str(nan), "--cfg", str(YAML)], "roi_head.shared_fc_layer.4.weight"),
         "text file": ([str(text), "--cfg", str(YAML)], "not a PyTorch checkpoint"),
         "pickle with code": ([str(code), "--cfg", str(YAML)], "needs code"),
         "unknown yaml field": ([str(CKPT), "--cfg", str(unknown)], "MODEL.ROI_HEAD.ROI_DROPOUT"),
@@ -115,6 +120,7 @@ def _bad_inputs(tmp: Path) -> dict[str, tuple[list[str], str]]:
 @pytest.mark.parametrize(
     "case",
     [
+        "NaN weights",
         "text file",
         "pickle with code",
         "unknown yaml field",

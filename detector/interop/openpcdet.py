@@ -28,7 +28,7 @@ from pathlib import Path
 
 import torch
 
-from detector.checkpoint import check_state_dict, save_checkpoint
+from detector.checkpoint import check_finite, check_state_dict, save_checkpoint
 from detector.config import DetectorConfig
 from detector.interop.openpcdet_config import (
     OpenPcdetConversion,
@@ -202,6 +202,7 @@ def convert_state_dict(
     """OpenPCDet tensors → our state dict for ``model`` (strictly: every tensor used, every shape checked)."""
     cfg = model.cfg
     ours = model.state_dict()
+    check_finite(state, where)  # names the file's own tensor
     layout = spconv_layout(state, model, where)
     graph = _graph(cfg) if cfg.fuse.enabled else None
     in_widths = [lv.mlp[-1] for lv in cfg.pool.levels]
