@@ -242,6 +242,18 @@ def test_bad_calibration(tmp_path: Path, checkpoint: Path, tool: str, case: str)
 
 
 CHECKPOINT_TOOLS: dict[str, Tool] = {
+    "swa": lambda d, c, o: [
+        "detector.train.swa",
+        "--checkpoints",
+        c,
+        c,
+        "--data",
+        d,
+        "--split",
+        "all",
+        "--out",
+        o / "swa.safetensors",
+    ],
     "inspect": FRAME_TOOLS["inspect"],
     "evaluate": DATASET_TOOLS["evaluate"],
     "fp": DATASET_TOOLS["fp"],
