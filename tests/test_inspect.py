@@ -391,8 +391,8 @@ def test_arguments_checked_before_any_work(
     dead_port = free.getsockname()[1]
     free.close()  # nobody listens there now
     cases = [
-        (["--screenshot", str(a_file / "shot.png")], "is a file, not a folder"),
-        (["--rerun-save", str(a_file / "out.rrd")], "is a file, not a folder"),
+        (["--screenshot", str(a_file / "shot.png")], "is not a folder"),
+        (["--rerun-save", str(a_file / "out.rrd")], "is not a folder"),
         (["--rerun-save", str(tmp_path / "no" / "out.rrd")], "does not exist"),
         (["--rerun-save", str(tmp_path)], "is a folder"),
         (["--max-frames", "0"], "--max-frames must be at least 1"),

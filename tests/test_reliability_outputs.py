@@ -78,9 +78,14 @@ def data(tmp_path: Path) -> tuple[Path, Path]:
 
 @pytest.fixture
 def sim_copy(tmp_path: Path) -> Path:
-    """A copy of the 2-frame simulated asset dataset (its sim_config.json predates the stored frames / val share)."""
+    """A copy of the 2-frame simulated asset dataset, its sim_config.json made as old as a record written before the
+    frame count and val share were stored (such datasets are checked against their ImageSets files)."""
     dst = tmp_path / "kitti_sim"
     shutil.copytree(ASSET, dst)
+    record = json.loads((dst / "sim_config.json").read_text())
+    for key in ("frames", "split_val"):
+        record.pop(key, None)
+    (dst / "sim_config.json").write_text(json.dumps(record, indent=2) + "\n")
     return dst
 
 

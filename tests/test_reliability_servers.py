@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import os
 import re
+import shutil
 import signal
 import socket
 import subprocess
@@ -277,15 +278,18 @@ def test_rerun_save_interrupted_leaves_no_file(tmp_path: Path, sig: signal.Signa
     128 + signal (130 for both is accepted), and neither the recording nor a ``.partial`` file is left."""
     out_dir = tmp_path / "out"
     out_dir.mkdir()
-    ids = ["000000", "000001"] * 10
-    args = (KITTI_SIM, "--split", "all", "--ids", *ids, "--rerun-save", out_dir / "rec.rrd")
+    frames = tmp_path / "frames"  # a folder of 20 frames (a repeated --ids is refused)
+    frames.mkdir()
+    for i in range(20):
+        shutil.copy(KITTI_SIM / "training" / "velodyne" / f"00000{i % 2}.bin", frames / f"{i:06d}.bin")
+    args = (frames, "--rerun-save", out_dir / "rec.rrd")
     with run("workbench.inspect", *args) as r:
-        r.wait_line(r"^00000[01]: [\d,]+ points")
+        r.wait_line(r"^0000\d\d: [\d,]+ points")
         r.proc.send_signal(sig)
         rc = r.wait()
         assert rc in {128 + sig, 130}, (rc, r.err)
         assert any("interrupted" in ln for ln in r.err) and not any("Traceback" in ln for ln in r.err), r.err
-    assert list(out_dir.iterdir()) == [] and sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+    assert list(out_dir.iterdir()) == [] and sorted(p.name for p in tmp_path.iterdir()) == ["frames", "out"]
 
 
 # ------------------------------------------------------------------------------------------------ serve (viser)
