@@ -157,6 +157,12 @@ def refused_and_nothing_written(args: list[str | Path], tmp: Path, watch: list[P
     assert after == before, f"{what}: files changed: {sorted(set(after) ^ set(before))[:5]}"
 
 
+def train_args(data: Path, out: Path, iters: int) -> list[str | Path]:
+    """A short training of the lite baseline into ``out/run`` (no GT sampling, no validation)."""
+    cmd: list[str | Path] = ["detector.train", "--preset", "voxel_rcnn_lite", "--data", data, "--out", out / "run"]
+    return [*cmd, "--iters", str(iters), "--no-gt-sampling", "--val-every", "0"]
+
+
 # tool name -> arguments, given (dataset root, checkpoint, output folder)
 Tool = Callable[[Path, Path, Path], list[str | Path]]
 FRAME_TOOLS: dict[str, Tool] = {
@@ -184,20 +190,7 @@ DATASET_TOOLS: dict[str, Tool] = {
     ],
     "fp": lambda d, c, o: ["workbench.fp", "--data", d, "--split", "all", "--checkpoint", c, "--out", o / "f"],
     "gt_database": lambda d, c, o: ["detector.train.gt_database", "--data", d, "--split", "all", "--quiet"],
-    "train": lambda d, c, o: [
-        "detector.train",
-        "--preset",
-        "voxel_rcnn_lite",
-        "--data",
-        d,
-        "--out",
-        o / "run",
-        "--iters",
-        "1",
-        "--no-gt-sampling",
-        "--val-every",
-        "0",
-    ],
+    "train": lambda d, c, o: train_args(d, o, iters=1),
 }
 
 
@@ -347,20 +340,7 @@ def test_unwritable_output(tmp_path: Path, checkpoint: Path, tool: str) -> None:
 
 LONG_TOOLS: dict[str, Tool] = {
     "sim": lambda d, c, o: ["detector.data.sim", "--out", o / "sim", "--frames", "400", "--quiet"],
-    "train": lambda d, c, o: [
-        "detector.train",
-        "--preset",
-        "voxel_rcnn_lite",
-        "--data",
-        d,
-        "--out",
-        o / "run",
-        "--iters",
-        "400",
-        "--no-gt-sampling",
-        "--val-every",
-        "0",
-    ],
+    "train": lambda d, c, o: train_args(d, o, iters=400),
     "evaluate": lambda d, c, o: [*DATASET_TOOLS["evaluate"](d, c, o), "--quiet"],
     "inspect": lambda d, c, o: [
         "workbench.inspect",

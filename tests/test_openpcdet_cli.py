@@ -40,6 +40,12 @@ def _run(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
     )
 
 
+def _inspect(*args: str | Path, checkpoint: Path | None = CKPT) -> subprocess.CompletedProcess:
+    """``workbench.inspect`` of the simulated frame with an OpenPCDet checkpoint and its yaml."""
+    model = ["--checkpoint", str(checkpoint)] if checkpoint is not None else []
+    return _run("-m", "workbench.inspect", str(SIM_FRAME), *model, "--openpcdet-cfg", str(YAML), *map(str, args))
+
+
 def _one_line_error(res: subprocess.CompletedProcess, *needles: str) -> None:
     assert res.returncode == 2, (res.returncode, res.stdout, res.stderr)
     lines = res.stderr.strip().splitlines()
@@ -141,50 +147,15 @@ def test_convert_bad_input_one_line_exit_2_nothing_written(tmp_path: Path, case:
 def test_inspect_bad_openpcdet_input(tmp_path: Path) -> None:
     args, _ = _bad_inputs(tmp_path)["pickle with code"]
     out = tmp_path / "x.rrd"
-    res = _run(
-        "-m",
-        "workbench.inspect",
-        str(SIM_FRAME),
-        "--checkpoint",
-        args[0],
-        "--openpcdet-cfg",
-        str(YAML),
-        "--rerun-save",
-        str(out),
-    )
-    _one_line_error(res, "needs code")
-    res = _run(
-        "-m",
-        "workbench.inspect",
-        str(SIM_FRAME),
-        "--checkpoint",
-        str(CKPT),
-        "--openpcdet-cfg",
-        str(YAML),
-        "--preset",
-        "voxel_rcnn_car",
-        "--rerun-save",
-        str(out),
-    )
-    _one_line_error(res, "--preset")
-    res = _run("-m", "workbench.inspect", str(SIM_FRAME), "--openpcdet-cfg", str(YAML), "--rerun-save", str(out))
-    _one_line_error(res, "--checkpoint")
+    _one_line_error(_inspect("--rerun-save", out, checkpoint=Path(args[0])), "needs code")
+    _one_line_error(_inspect("--preset", "voxel_rcnn_car", "--rerun-save", out), "--preset")
+    _one_line_error(_inspect("--rerun-save", out, checkpoint=None), "--checkpoint")
     assert list(tmp_path.glob("*.rrd*")) == []
 
 
 def test_inspect_evaluate_fp_open_the_pth(tmp_path: Path) -> None:
     rrd = tmp_path / "out.rrd"
-    res = _run(
-        "-m",
-        "workbench.inspect",
-        str(SIM_FRAME),
-        "--checkpoint",
-        str(CKPT),
-        "--openpcdet-cfg",
-        str(YAML),
-        "--rerun-save",
-        str(rrd),
-    )
+    res = _inspect("--rerun-save", rrd)
     assert res.returncode == 0, res.stderr
     assert rrd.is_file() and rrd.stat().st_size > 10_000
     # FOV_POINTS_ONLY: 17,525 of the frame's 113,425 points are in the camera image (the fixture's own mask)

@@ -55,6 +55,7 @@ __all__ = [
     "read_calib",
     "read_label",
     "read_points",
+    "read_text",
     "unknown_classes",
     "warn_unknown_classes",
     "write_calib",
@@ -84,6 +85,16 @@ class LabelError(DataError):
 
 class CalibrationError(DataError):
     """A malformed or incomplete KITTI calibration file."""
+
+
+def read_text(path: str | os.PathLike[str]) -> str | None:
+    """A small text file's contents, or None when it is not text (not UTF-8, or holding NUL bytes): the one check that
+    label, calibration and split files share, so a binary file is refused instead of parsed."""
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        return None
+    return None if "\0" in text else text
 
 
 @contextmanager
@@ -597,10 +608,9 @@ def read_label(path: str | os.PathLike[str], *, require_score: bool = False) -> 
     path = Path(path)
     if not path.is_file():
         raise LabelError(f"{path}: no such label file")
-    try:
-        text = path.read_text(encoding="utf-8")
-    except UnicodeDecodeError:
-        raise LabelError(f"{path}: not a text file (expected KITTI label lines)") from None
+    text = read_text(path)
+    if text is None:
+        raise LabelError(f"{path}: not a text file (expected KITTI label lines)")
     objects = []
     for lineno, line in enumerate(text.splitlines(), start=1):
         if not line.strip():
@@ -797,11 +807,8 @@ def read_calib(path: str | os.PathLike[str]) -> Calibration:
     if not path.is_file():
         raise CalibrationError(f"{path}: no such calibration file")
     mats: dict[str, np.ndarray] = {}
-    try:
-        text = path.read_text(encoding="utf-8")
-    except UnicodeDecodeError:
-        text = "\0"
-    if "\0" in text:
+    text = read_text(path)
+    if text is None:
         raise CalibrationError(f"{path}: not a text file (expected KITTI calibration lines 'KEY: values')")
     for lineno, line in enumerate(text.splitlines(), start=1):
         if not line.strip():

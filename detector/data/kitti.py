@@ -32,6 +32,7 @@ from detector.data.io import (
     read_calib,
     read_label,
     read_points,
+    read_text,
     unknown_classes,
     warn_unknown_classes,
 )
@@ -166,11 +167,8 @@ def unique_ids(ids: Sequence[str], what: str) -> list[str]:
 
 def _read_split(split_file: Path) -> list[str]:
     """The ids of an ``ImageSets/<split>.txt`` file, one per line (blank lines skipped), each at most once."""
-    try:
-        text = split_file.read_text(encoding="utf-8")
-    except UnicodeDecodeError:
-        text = "\0"
-    if "\0" in text:
+    text = read_text(split_file)
+    if text is None:
         raise DatasetError(f"{split_file}: not a text file (expected one frame id per line)")
     ids: list[str] = []
     first: dict[str, int] = {}
