@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
+import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -122,3 +125,44 @@ def sim_frame():
     from detector.data.sim import dataset_preset, simulate_frame
 
     return simulate_frame(dataset_preset("kitti"), seed=0, index=0)
+
+
+@contextlib.contextmanager
+def serve_in_thread(argv: list[str], capsys: pytest.CaptureFixture[str], deadline_s: float = 300.0):
+    """``workbench.serve`` in a thread until it prints its URL; yields ``(url, rc)`` and stops it like Ctrl-C after.
+
+    ``rc`` is a list that holds the exit status once the server stopped. Deadlines are generous: a loaded machine
+    is slow to import, build the model and start viser.
+    """
+    from workbench.serve import main
+
+    stop = threading.Event()
+    rc: list[int] = []
+    t = threading.Thread(target=lambda: rc.append(main(argv, stop=stop)))
+    t.start()
+    try:
+        url = None
+        deadline = time.monotonic() + deadline_s
+        while url is None and time.monotonic() < deadline and t.is_alive():
+            for line in capsys.readouterr().out.splitlines():
+                if line.startswith("serving the workbench at "):
+                    url = line.split()[4]
+            time.sleep(0.1)
+        assert url is not None, f"workbench.serve printed no URL within {deadline_s:.0f} s (exit {rc})"
+        yield url, rc
+    finally:
+        stop.set()
+        t.join(timeout=deadline_s)
+    assert not t.is_alive(), "workbench.serve did not stop"
+
+
+def ipv6_loopback() -> bool:
+    """Whether this machine can bind ::1 (IPv6 tests skip visibly without it)."""
+    import socket
+
+    try:
+        with socket.socket(socket.AF_INET6) as s:
+            s.bind(("::1", 0))
+        return True
+    except OSError:
+        return False

@@ -10,14 +10,13 @@ from __future__ import annotations
 import shutil
 import subprocess
 import sys
-import threading
-import time
 import urllib.request
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from conftest import serve_in_thread
 
 REPO = Path(__file__).resolve().parents[1]
 FIXTURE = REPO.parent / "shared" / "interop" / "openpcdet"
@@ -176,33 +175,11 @@ def test_inspect_evaluate_fp_open_the_pth(tmp_path: Path) -> None:
 
 
 def test_serve_opens_the_pth(capsys) -> None:
-    from workbench.serve import main
-
-    stop = threading.Event()
-    rc: list[int] = []
-    t = threading.Thread(
-        target=lambda: rc.append(
-            main(
-                [str(SIM_FRAME), "--checkpoint", str(CKPT), "--openpcdet-cfg", str(YAML), "--max-points", "3000"],
-                stop=stop,
-            )
-        )
-    )
-    t.start()
-    url = None
-    try:
-        deadline = time.monotonic() + 300  # generous: the machine may be loaded
-        while url is None and time.monotonic() < deadline and t.is_alive():
-            for line in capsys.readouterr().out.splitlines():
-                if line.startswith("serving the workbench at "):
-                    url = line.split()[4]
-            time.sleep(0.1)
-        assert url is not None and url.startswith("http://127.0.0.1:")
-        with urllib.request.urlopen(url, timeout=30) as r:
+    argv = [str(SIM_FRAME), "--checkpoint", str(CKPT), "--openpcdet-cfg", str(YAML), "--max-points", "3000"]
+    with serve_in_thread(argv, capsys) as (url, rc):
+        assert url.startswith("http://127.0.0.1:")
+        with urllib.request.urlopen(url, timeout=60) as r:
             assert r.status == 200
-    finally:
-        stop.set()
-        t.join(timeout=300)
     assert rc == [0]
 
 

@@ -25,7 +25,7 @@ from pathlib import Path
 import psutil
 import pytest
 import torch
-from conftest import tiny_config
+from conftest import ipv6_loopback, tiny_config
 
 REPO = Path(__file__).resolve().parents[1]
 KITTI_SIM = REPO / "assets" / "kitti_sim"
@@ -328,16 +328,7 @@ def test_serve_on_all_interfaces_warns_and_says_where_it_is_bound(tiny_ckpt: Pat
         assert wait_gone({r.proc.pid}, {port}) == (set(), set())
 
 
-def _ipv6_loopback() -> bool:
-    try:
-        with socket.socket(socket.AF_INET6) as s:
-            s.bind(("::1", 0))
-        return True
-    except OSError:
-        return False
-
-
-@pytest.mark.skipif(not _ipv6_loopback(), reason="no IPv6 loopback on this machine")
+@pytest.mark.skipif(not ipv6_loopback(), reason="no IPv6 loopback on this machine")
 def test_serve_on_ipv6_loopback(tiny_ckpt: Path) -> None:
     with run("workbench.serve", FRAME, "--checkpoint", tiny_ckpt, "--host", "::1", "--max-points", "500") as r:
         m = r.wait_line(SERVE_READY)

@@ -11,7 +11,7 @@ import numpy as np
 import psutil
 import pytest
 import torch
-from conftest import tiny_config
+from conftest import ipv6_loopback, serve_in_thread, tiny_config
 
 from workbench.viser_app import LAYERS, ViewFrame, WorkbenchApp, box_segments, start_server
 
@@ -230,48 +230,17 @@ def _write_predictions(path: Path, frame) -> np.ndarray:
 def test_serve_cli_runs_and_stops(tmp_path: Path, tiny_model, kitti_root: Path, sim_frame, capsys) -> None:
     from detector.checkpoint import save_checkpoint
     from detector.data.kitti import KittiDataset
-    from workbench.serve import main
 
     ckpt = save_checkpoint(tiny_model, tmp_path / "tiny.safetensors")
     frame = KittiDataset(kitti_root, split="all", part="training").frame(sim_frame.frame_id)
     preds = tmp_path / "preds"
     preds.mkdir()
     _write_predictions(preds / f"{sim_frame.frame_id}.txt", frame)
-    stop = threading.Event()
-    rc: list[int] = []
-    t = threading.Thread(
-        target=lambda: rc.append(
-            main(
-                [
-                    str(kitti_root),
-                    "--split",
-                    "all",
-                    "--checkpoint",
-                    str(ckpt),
-                    "--predictions",
-                    str(preds),
-                    "--max-points",
-                    "3000",
-                ],
-                stop=stop,
-            )
-        )
-    )
-    t.start()
-    try:
-        url = None
-        deadline = time.time() + 60
-        while url is None and time.time() < deadline and t.is_alive():
-            for line in capsys.readouterr().out.splitlines():
-                if line.startswith("serving the workbench at "):
-                    url = line.split()[4]
-            time.sleep(0.1)
-        assert url is not None and url.startswith("http://127.0.0.1:")
-        with urllib.request.urlopen(url, timeout=10) as r:
+    argv = [str(kitti_root), "--split", "all", "--checkpoint", str(ckpt), "--predictions", str(preds)]
+    with serve_in_thread([*argv, "--max-points", "3000"], capsys) as (url, rc):
+        assert url.startswith("http://127.0.0.1:")
+        with urllib.request.urlopen(url, timeout=60) as r:
             assert r.status == 200
-    finally:
-        stop.set()
-        t.join(timeout=30)
     assert rc == [0]
     port = int(url.rsplit(":", 1)[1])
     assert not _listen_addrs(port)
@@ -372,18 +341,7 @@ def test_start_server_refuses_a_busy_port(tiny_model, view_frame: ViewFrame) -> 
         assert not _listen_addrs(busy + 1)  # nothing was started on the next port either
 
 
-def _ipv6_loopback() -> bool:
-    import socket
-
-    try:
-        with socket.socket(socket.AF_INET6) as s:
-            s.bind(("::1", 0))
-        return True
-    except OSError:
-        return False
-
-
-@pytest.mark.skipif(not _ipv6_loopback(), reason="no IPv6 loopback on this machine")
+@pytest.mark.skipif(not ipv6_loopback(), reason="no IPv6 loopback on this machine")
 def test_ipv6_loopback_url_is_bracketed(tiny_model, view_frame: ViewFrame) -> None:
     app = WorkbenchApp(start_server("::1"), [view_frame].__getitem__, 1, tiny_model.cfg.class_names, max_points=500)
     try:
