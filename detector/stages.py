@@ -7,6 +7,7 @@ One batching convention (ARCHITECTURE.md §3): points and voxels carry a batch-i
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import torch
@@ -221,6 +222,10 @@ class Detections:
 
     def __len__(self) -> int:
         return int(self.boxes.shape[0])
+
+    def names(self, class_names: Sequence[str]) -> list[str]:
+        """The class name of each box (``labels`` are 1-based into ``class_names``)."""
+        return [class_names[k - 1] for k in self.labels.tolist()]
 
 
 @dataclass(frozen=True)

@@ -40,6 +40,7 @@ from detector.cli import ArgumentParser, UsageError, add_openpcdet_arguments, ch
 from detector.data.fov import model_points
 from detector.data.io import read_calib, read_label, read_points
 from detector.data.kitti import KittiDataset, find_frame_files, labels_to_lidar, unique_ids
+from workbench.analysis.matching import MATCH_IOU
 from workbench.process import (
     ChildServer,
     exposure_warning,
@@ -68,7 +69,6 @@ DEFAULT_PRESET = "pop_rcnn_v_lite"
 DEMO_MODELS = {name: REPO / "assets" / "models" / f"{name}.safetensors" for name in (DEFAULT_PRESET, "voxel_rcnn_lite")}
 """The demo models trained by this project (``assets/models/README.md`` is their model card)."""
 DEMO_CHECKPOINT = DEMO_MODELS[DEFAULT_PRESET]
-MATCH_IOU = {"Car": 0.7, "Pedestrian": 0.5, "Cyclist": 0.5}
 POINT_SUFFIXES = (".bin", ".npy", ".pcd", ".ply")
 
 

@@ -43,6 +43,7 @@ from detector.data.io import KITTI_LABEL_CLASSES, Calibration, KittiObject, unkn
 from detector.data.kitti import labels_to_lidar
 
 __all__ = [
+    "MATCH_IOU",
     "EvalInputs",
     "FrameMatch",
     "FrameRecord",
@@ -59,6 +60,11 @@ __all__ = [
 ]
 
 _NO_SCORE = np.nan
+
+MATCH_IOU: dict[str, float] = {"Car": 0.7, "Pedestrian": 0.5, "Cyclist": 0.5}
+"""The one class -> IoU threshold table (KITTI's strict overlaps, Waymo's LEVEL thresholds): a box is a true positive
+of its class at this IoU. Every view (``inspect``, ``serve``), ``evaluate``, ``fp`` and the model card use it; a class
+not listed matches at 0.5."""
 
 
 def _f64(values: Iterable[float], n: int, width: int | None = None) -> np.ndarray:
