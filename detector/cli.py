@@ -1,12 +1,13 @@
 """Shared command-line plumbing: one-line errors and exit status 2 for bad input, never a traceback.
 
-* :func:`run_guarded` runs a CLI body: bad input (:class:`DataError`, :class:`UsageError`, an ``OSError`` such as a
-  missing file or a full disk) gives one line on stderr and exit status 2; Ctrl-C and SIGTERM give ``interrupted`` and
-  130 / 143 (SIGTERM is turned into a :class:`KeyboardInterrupt` for the time of the body, so ``finally`` blocks and
-  :func:`staged_output` clean up after both).
+* :func:`run_guarded` runs a CLI body: bad input (:class:`DataError`, :class:`UsageError`, a ``ConfigError``, an
+  ``OSError`` such as a missing file or a full disk) gives one line on stderr and exit status 2; Ctrl-C and SIGTERM
+  give ``interrupted`` and 130 / 143 (SIGTERM is turned into a :class:`KeyboardInterrupt` for the time of the body,
+  so ``finally`` blocks and :func:`staged_output` clean up after both).
 * :func:`staged_output` writes the outputs of a run into a hidden folder and moves them into place together at the
   end; an error or an interrupt leaves nothing behind (a folder the user already had keeps its other files).
 * :func:`check_output_folder`, :func:`check_device` check output paths and ``--device`` before any work.
+* :func:`add_set_argument` adds ``--set FIELD=VALUE`` (detector config overrides) to a parser.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import threading
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 
+from detector.config import ConfigError
 from detector.data.io import DataError
 
 __all__ = [
@@ -31,6 +33,7 @@ __all__ = [
     "Terminated",
     "UsageError",
     "add_openpcdet_arguments",
+    "add_set_argument",
     "check_device",
     "check_output_file",
     "check_output_folder",
@@ -141,6 +144,21 @@ def add_openpcdet_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
+def add_set_argument(p: argparse.ArgumentParser) -> None:
+    """``--set FIELD=VALUE`` (repeatable): detector config fields set through the strict loader
+    (:func:`detector.config.apply_overrides`); a wrong name or value is a :class:`~detector.config.ConfigError`."""
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="set a detector config field, e.g. --set head.score_thresh=0.05 or --set rpn.nms_test.post_max=200 "
+        "(repeatable; the value is JSON or a bare word; "
+        "python -m detector.summary --preset NAME --config lists the fields)",
+    )
+
+
 def _os_error_line(e: OSError) -> str:
     if isinstance(e, (FileNotFoundError, NotADirectoryError, PermissionError)) and str(e):
         return str(e)
@@ -148,8 +166,21 @@ def _os_error_line(e: OSError) -> str:
     return f"{e.filename}: {what}" if e.filename else what
 
 
+def _forget_unhandled_interrupt() -> None:
+    """Undo CPython's "ended by Ctrl-C" mark for an interrupt that was handled.
+
+    When a ``KeyboardInterrupt`` ends code run from a *string* (``exec``/``eval`` of source text: dataclass and sympy
+    definitions made by the ~800 modules torch imports lazily at the first training step are such code), CPython
+    marks the run as ended by SIGINT even if a caller catches the exception, and ``python -m`` then kills itself with
+    SIGINT at exit instead of returning our status (seen as exit -2 instead of 130 in about one run in five). Every
+    string eval starts by clearing that mark (``run_eval_code_obj``), so an empty one does.
+    """
+    exec("", {})  # constant empty source: clears the mark, runs nothing
+
+
 def run_guarded(prog: str, body: Callable[[], int | None]) -> int:
-    """Run a CLI body; bad input (:class:`DataError`, :class:`UsageError`, ``OSError``): one line, exit 2.
+    """Run a CLI body; bad input (:class:`DataError`, :class:`UsageError`, a config's
+    :class:`~detector.config.ConfigError`, ``OSError``): one line, exit 2.
 
     Ctrl-C prints ``interrupted`` (and the interrupt's ``note``, if the body set one) and returns 130; SIGTERM
     (SIGHUP) is raised in the body as :class:`Terminated` (a :class:`KeyboardInterrupt`, so the same clean-up runs)
@@ -158,7 +189,7 @@ def run_guarded(prog: str, body: Callable[[], int | None]) -> int:
     with signal_exits():
         try:
             rc = body()
-        except (DataError, UsageError) as e:
+        except (DataError, UsageError, ConfigError) as e:
             msg = str(e).splitlines()[0] if str(e) else type(e).__name__
             print(f"{prog}: error: {msg}", file=sys.stderr)
             return EXIT_BAD_INPUT
@@ -167,6 +198,7 @@ def run_guarded(prog: str, body: Callable[[], int | None]) -> int:
             print(f"{prog}: error: {msg}", file=sys.stderr)
             return EXIT_BAD_INPUT
         except KeyboardInterrupt as e:
+            _forget_unhandled_interrupt()
             note = getattr(e, "note", None)  # e.g. what a resumable run left, set by the body
             print(f"{prog}: interrupted" + (f": {note}" if note else ""), file=sys.stderr)
             return 128 + e.signum if isinstance(e, Terminated) else 130

@@ -414,10 +414,7 @@ def test_interrupt_leaves_nothing(tmp_path: Path, checkpoint: Path, tool: str, s
     assert not alive, f"{tool}: processes left behind: {alive}"
     if p.returncode == 0 and not servers_end_clean:
         return  # finished before the signal arrived: a complete run, nothing to check here
-    # -SIGINT: Python's own exit after a KeyboardInterrupt, seen once in a few runs of `train` after it had printed its
-    # one line and cleaned up (an open defect: the second raise is not yet found); the checks below still apply
-    allowed = (expected, 0, -int(sig)) if sig == signal.SIGINT else (expected, 0)
-    assert p.returncode in allowed, f"{tool}: exit {p.returncode} after {sig.name}\n{err[-3000:]}"
+    assert p.returncode in (expected, 0), f"{tool}: exit {p.returncode} after {sig.name}\n{err[-3000:]}"
     lines = [ln for ln in err.strip().splitlines() if "%|" not in ln]  # progress bars aside
     assert len(lines) <= 1, f"{tool}: stderr\n{err[-3000:]}"
     left = {k for k in snapshot(data, out) if k not in before}
