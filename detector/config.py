@@ -3,6 +3,8 @@
 Each field's docstring is its documentation (and the CLI help). A config is never mutated: derived values are
 properties. ``DetectorConfig.from_dict`` rejects unknown keys and wrong types with a message naming the dotted path of
 the field, so a typo never silently switches a stage off (the OpenPCDet ``.get(key, None)`` anti-pattern, STYLE.md §13).
+:func:`apply_overrides` sets fields by dotted path (``head.score_thresh=0.05``, the command lines' ``--set``) through
+the same strict loader, so defaults live only here, in the dataclasses.
 
 Presets (:func:`preset`, :data:`PRESETS`):
 
@@ -24,9 +26,10 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 import types
 import typing
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
@@ -48,6 +51,7 @@ __all__ = [
     "RoiPoolConfig",
     "RpnConfig",
     "VoxelConfig",
+    "apply_overrides",
     "from_dict",
     "preset",
     "to_dict",
@@ -434,6 +438,56 @@ def from_dict(cls: type, data: dict[str, Any], path: str = "") -> Any:
         raise
     except (TypeError, ValueError) as e:
         raise ConfigError(f"{path or cls.__name__}: {e}") from None
+
+
+_STEP = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)((?:\[\d+\])*)$")
+
+
+def _override_value(text: str) -> Any:
+    """A ``--set`` value: JSON (``0.05``, ``true``, ``[4, 1.7, 1.6]``, ``"car"``, ``null``), else the bare string."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def apply_overrides(cfg: DetectorConfig, overrides: Sequence[str]) -> DetectorConfig:
+    """``cfg`` with fields set by ``PATH=VALUE`` items (``head.score_thresh=0.05``, ``pool.levels[0].radius=0.5``).
+
+    The path names dataclass fields and tuple indices; the value is JSON (bare words are strings). The result goes
+    through the strict loader, so a wrong name, index or type raises :class:`ConfigError` naming the path.
+    """
+    data = cfg.to_dict()
+    for item in overrides:
+        path, sep, text = item.partition("=")
+        path = path.strip()
+        if not sep or not path:
+            raise ConfigError(f"--set {item!r}: expected FIELD=VALUE, e.g. head.score_thresh=0.05")
+        node: Any = data
+        keys: list[str | int] = []
+        for step in path.split("."):
+            m = _STEP.match(step)
+            if m is None:
+                raise ConfigError(f"--set {path}: {step!r} is not a field name")
+            keys += [m.group(1), *(int(i) for i in re.findall(r"\d+", m.group(2)))]
+        for depth, key in enumerate(keys):
+            if isinstance(key, str):
+                if not isinstance(node, dict):
+                    parent = "".join(f"[{k}]" if isinstance(k, int) else f".{k}" for k in keys[:depth]).lstrip(".")
+                    raise ConfigError(f"--set {path}: {parent} is a value, not a group of fields")
+                if key not in node:
+                    known = ", ".join(sorted(node))
+                    raise ConfigError(f"--set {path}: unknown field {key!r} (known here: {known})")
+            elif not isinstance(node, list) or not 0 <= key < len(node):
+                raise ConfigError(f"--set {path}: index {key} is out of range")
+            if depth == len(keys) - 1:
+                node[key] = _override_value(text.strip())
+            else:
+                node = node[key]
+    try:
+        return DetectorConfig.from_dict(data)
+    except ConfigError as e:
+        raise ConfigError(f"--set: {e}") from None
 
 
 # ----------------------------------------------------------------------------------------------------------------------
