@@ -19,11 +19,11 @@ import torch
 
 from detector.boxes import boxes_lidar_to_camera
 from detector.data.io import Calibration
+from detector.data.predictions import project_boxes_to_image
 from workbench.analysis.breakdown import metrics_table
 from workbench.analysis.kitti_ap import evaluate_kitti
 from workbench.analysis.matching import EvalInputs, ObjectTable
 from workbench.analysis.waymo_ap import evaluate_waymo
-from workbench.evaluate import project_boxes_to_image
 
 SIZES = {"Car": (3.9, 1.6, 1.5), "Van": (5.0, 1.9, 2.1), "Pedestrian": (0.8, 0.6, 1.75), "Cyclist": (1.8, 0.6, 1.7)}
 

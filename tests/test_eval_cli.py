@@ -15,16 +15,11 @@ import torch
 from detector.boxes import corners
 from detector.data import io
 from detector.data.kitti import KittiDataset, labels_to_lidar
+from detector.data.predictions import detections_to_kitti, project_boxes_to_image, read_predictions
 from workbench.analysis.breakdown import CSV_COLUMNS, METRIC_NAMES, metrics_table, recall_by_points
 from workbench.analysis.matching import FrameRecord, build_inputs
 from workbench.analysis.waymo_ap import evaluate_waymo
-from workbench.evaluate import (
-    detections_to_kitti,
-    main,
-    predict_split,
-    project_boxes_to_image,
-    read_predictions,
-)
+from workbench.evaluate import main, predict_split
 
 REPO = Path(__file__).resolve().parents[1]
 CALIB = io.Calibration.kitti_like()

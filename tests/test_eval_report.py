@@ -40,7 +40,7 @@ TEX = Path(__file__).resolve().parents[2] / "shared" / "paper" / "pop-rcnn.tex"
 def small_inputs(n_car: int = 45, n_ped: int = 5) -> EvalInputs:
     """Cars and pedestrians in a row along x, detected perfectly; LiDAR and camera columns both filled."""
     from detector.data.io import Calibration, KittiObject
-    from workbench.evaluate import detections_to_kitti
+    from detector.data.predictions import detections_to_kitti
 
     calib = Calibration.kitti_like()
     boxes = [[6.0 + 1.5 * k, (-1) ** k * 4.0, -0.9, 3.9, 1.6, 1.5, 0.1] for k in range(n_car)]

@@ -10,6 +10,7 @@ import pandas as pd
 import pytest
 
 from detector.data import io
+from detector.data.predictions import detections_to_kitti
 from workbench.analysis.false_positives import (
     ERROR_TYPES,
     FIX_TYPES,
@@ -23,7 +24,6 @@ from workbench.analysis.false_positives import (
     false_positive_table,
     miss_table,
 )
-from workbench.evaluate import detections_to_kitti
 from workbench.fp import main
 
 CALIB = io.Calibration.kitti_like()

@@ -216,7 +216,7 @@ def _write_predictions(path: Path, frame) -> np.ndarray:
     returns the FP box."""
     from detector.data.io import write_label
     from detector.data.kitti import labels_to_lidar
-    from workbench.evaluate import detections_to_kitti
+    from detector.data.predictions import detections_to_kitti
 
     gt = labels_to_lidar(frame.objects, frame.calib)
     car = gt.boxes[list(gt.names).index("Car")][None].astype(np.float64)

@@ -22,7 +22,7 @@ each type is computed per class and range bucket — definitions in :mod:`workbe
 
 ``--top K`` (default 20; 0 = all) limits the gallery, the report listing and the Rerun steps to the K highest-scoring
 false positives. Predictions come from ``--predictions`` (KITTI result files,
-:func:`workbench.evaluate.load_predictions`) or from running the detector here
+:func:`detector.data.predictions.load_predictions`) or from running the detector here
 (:func:`workbench.evaluate.predict_split`, in memory, with the DADCS trace; default: the demo model). Everything is
 computed before anything is written, every output path is checked before any work, and the outputs (the recording
 included) are staged and moved into place together at the end (:func:`detector.cli.staged_output`): bad input, a
@@ -110,7 +110,8 @@ def _run_model(
     args: Any, dataset: KittiDataset, ids: Sequence[str]
 ) -> tuple[dict[str, list[KittiObject]], dict[str, dict[str, np.ndarray]]]:
     """Run the detector in memory with its trace: KITTI lines per frame and the DADCS numbers of each line."""
-    from workbench.evaluate import detections_to_kitti, predict_split
+    from detector.data.predictions import detections_to_kitti
+    from workbench.evaluate import predict_split
     from workbench.inspect import DEMO_CHECKPOINT, resolve_model
 
     if args.checkpoint is None and args.preset is None and not DEMO_CHECKPOINT.is_file():
@@ -376,7 +377,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
         density: dict[str, dict[str, np.ndarray]] = {}
         if args.predictions is not None:
-            from workbench.evaluate import load_predictions
+            from detector.data.predictions import load_predictions
 
             preds, missing, _ = load_predictions(args.predictions, ids)
             source = f"`{args.predictions}`" + (f" ({len(missing)} frames without a file)" if missing else "")

@@ -645,8 +645,8 @@ def fp_table_from_predictions(inputs: Sequence[Any], pred_dir: str) -> pd.DataFr
     from detector.cli import UsageError
     from detector.data.io import read_calib, read_label, read_points
     from detector.data.kitti import labels_to_lidar
+    from detector.data.predictions import load_predictions
     from workbench.analysis import false_positives as fpa
-    from workbench.evaluate import load_predictions
 
     labelled = [f for f in inputs if f.label is not None and f.calib is not None]
     if not labelled:
