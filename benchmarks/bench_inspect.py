@@ -19,8 +19,8 @@ from pathlib import Path
 import rerun as rr
 import torch
 
+from detector.checkpoint import load_model
 from detector.data.io import read_points
-from detector.model import load_model
 from workbench.inspect import DEMO_CHECKPOINT
 from workbench.rerun_log import default_blueprint, log_static, log_trace
 

@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from detector.checkpoint import load_model
 from detector.data.io import read_points
-from detector.model import load_model
 from workbench.viser_app import CHROMIUM, CHROMIUM_ARGS, ViewFrame, WorkbenchApp, start_server
 
 REPO = Path(__file__).resolve().parents[1]

@@ -11,11 +11,13 @@ first use, so ``import detector.boxes`` stays light.
 
 from __future__ import annotations
 
+import importlib
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
+    from detector.checkpoint import load_model
     from detector.config import DetectorConfig, preset
-    from detector.model import PopRcnn, load_model
+    from detector.model import PopRcnn
 
 __all__ = ["DetectorConfig", "PopRcnn", "load_model", "preset"]
 __version__ = "0.1.0"
@@ -24,13 +26,11 @@ _LAZY = {
     "DetectorConfig": "detector.config",
     "preset": "detector.config",
     "PopRcnn": "detector.model",
-    "load_model": "detector.model",
+    "load_model": "detector.checkpoint",
 }
 
 
 def __getattr__(name: str) -> Any:
     if name in _LAZY:
-        import importlib
-
         return getattr(importlib.import_module(_LAZY[name]), name)
     raise AttributeError(f"module 'detector' has no attribute {name!r}")

@@ -12,7 +12,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-from detector.checkpoint import _paths
+from detector.checkpoint import checkpoint_paths
 from detector.cli import ArgumentParser, UsageError, parse, run_guarded
 from detector.interop.openpcdet import SPCONV_LAYOUTS, convert_openpcdet
 from detector.model import PopRcnn
@@ -46,7 +46,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parse(parser, argv)
 
     def body() -> int:
-        weights, cfg_json = _paths(args.out)
+        weights, cfg_json = checkpoint_paths(args.out)
         if not weights.parent.is_dir():
             raise UsageError(f"{weights.parent}: output folder does not exist")
         if not args.force and (weights.exists() or cfg_json.exists()):

@@ -1,10 +1,12 @@
-"""PopRcnn: the explicit composition of the stages (paper Fig. 2), and the public ``load_model`` / ``detect`` API.
+"""PopRcnn: the explicit composition of the stages (paper Fig. 2) and its ``detect`` API.
 
 points → voxelisation + MeanVFE → sparse 3D backbone (x_conv1..4) → height compression + BEV backbone → anchor RPN +
 proposal layer → RoI grid pyramid pooling (POP-Pool) → POP-Fuse → shared FCs → regression → DADCS → classification →
 final NMS. Every stage returns its typed output (``detector.stages``); ``forward(batch, trace=True)`` returns them all
 in a :class:`~detector.stages.Trace` with per-stage wall times, so tools never dig through string-keyed dicts.
 The same class builds every preset: Voxel-RCNN (shared grid, no fusion, no density), POP-RCNN-V and the ablations.
+Training supervision lives beside the heads that own it (:mod:`detector.rpn_targets`, :mod:`detector.roi_targets`);
+models from presets and files come from :func:`detector.checkpoint.load_model`.
 """
 
 from __future__ import annotations
@@ -12,7 +14,6 @@ from __future__ import annotations
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -20,17 +21,17 @@ from torch import Tensor, nn
 
 from detector.backbone3d import SparseBackbone3d
 from detector.bev import BevBackbone, height_compression
-from detector.config import ConfigError, DetectorConfig, preset
+from detector.config import ConfigError, DetectorConfig
 from detector.pop_fuse import PopFuse
 from detector.pop_pool import RoiGridPyramidPool
 from detector.roi_head import RoiHead, post_process
+from detector.roi_targets import RoiTargets, rcnn_losses, sample_rois
 from detector.rpn import Rpn
+from detector.rpn_targets import assign_anchor_targets, rpn_losses
 from detector.stages import DetectorOutput, FusedFeatures, GridPyramid, GroundTruth, PointBatch, Proposals, Trace
-from detector.train.losses import rcnn_losses, rpn_losses
-from detector.train.targets import RoiTargets, assign_anchor_targets, sample_rois
 from detector.voxelize import voxelize
 
-__all__ = ["OPENPCDET_SUFFIXES", "PopRcnn", "conv_out_depth", "load_model"]
+__all__ = ["PopRcnn", "conv_out_depth"]
 
 
 class PopRcnn(nn.Module):
@@ -240,39 +241,3 @@ class _Timer:
         if self.cuda:
             torch.cuda.synchronize()
         self.store[name] = time.perf_counter() - t0
-
-
-OPENPCDET_SUFFIXES = (".pth", ".pt", ".ckpt")
-"""File endings read as OpenPCDet checkpoints (with their model yaml) rather than as our ``.safetensors``."""
-
-
-def load_model(
-    preset_or_checkpoint: str | Path | DetectorConfig,
-    *,
-    device: str | torch.device = "cpu",
-    openpcdet_cfg: str | Path | None = None,
-    cfg_root: str | Path | None = None,
-) -> PopRcnn:
-    """A model in eval mode from a preset name, a :class:`DetectorConfig`, or a checkpoint path.
-
-    A preset gives untrained weights; ``.safetensors`` checkpoints are loaded with
-    :func:`detector.checkpoint.load_checkpoint`; an OpenPCDet checkpoint (``.pth``) is converted on the fly with its
-    model yaml ``openpcdet_cfg`` (default: the ``.yaml`` of the same stem beside it; ``cfg_root``: OpenPCDet's
-    ``tools/`` folder for its ``_BASE_CONFIG_``), see :mod:`detector.interop.openpcdet`.
-    """
-    if isinstance(preset_or_checkpoint, DetectorConfig):
-        model = PopRcnn(preset_or_checkpoint)
-    else:
-        name = str(preset_or_checkpoint)
-        if name.lower().endswith(OPENPCDET_SUFFIXES) or openpcdet_cfg is not None:
-            # detector.interop builds on this module: imported when first needed
-            from detector.interop.openpcdet import load_openpcdet
-
-            model, _ = load_openpcdet(name, openpcdet_cfg, cfg_root=cfg_root)
-        elif name.endswith((".safetensors", ".json")) or Path(name).exists():
-            from detector.checkpoint import load_checkpoint
-
-            model = load_checkpoint(name)
-        else:
-            model = PopRcnn(preset(name))
-    return model.to(device).eval()

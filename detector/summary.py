@@ -13,11 +13,11 @@ from collections.abc import Sequence
 
 from torch import nn
 
-from detector.checkpoint import load_checkpoint
+from detector.checkpoint import OPENPCDET_SUFFIXES, load_checkpoint
 from detector.cli import ArgumentParser, UsageError, add_openpcdet_arguments, parse, run_guarded
 from detector.config import PRESETS, ConfigError, preset
 from detector.interop.openpcdet import SPCONV_LAYOUTS, load_openpcdet
-from detector.model import OPENPCDET_SUFFIXES, PopRcnn
+from detector.model import PopRcnn
 
 __all__ = ["main", "parameter_table"]
 

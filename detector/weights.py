@@ -1,4 +1,4 @@
-"""Checkpoints: ``safetensors`` weights plus the JSON config they belong to.
+"""Checkpoints on disk: ``safetensors`` weights plus the JSON config they belong to.
 
 ``save_checkpoint(model, "run/model.safetensors")`` writes ``model.safetensors`` (weights, with the config JSON also in
 its metadata) and ``model.json`` (the config, readable) atomically. ``load_checkpoint`` rebuilds the model from the
@@ -6,6 +6,9 @@ config and loads the weights strictly: a tensor missing, unexpected, of another 
 loading with a one-line :class:`CheckpointError` naming the first such tensor; a ``.json`` that differs from the config
 in the weights' metadata, or a config that does not build a model, stops it too. Weights never go through pickle (no
 ``torch.load``; OpenPCDet ``.pth`` files are read by :mod:`detector.interop.openpcdet` with ``weights_only=True``).
+
+This is the format only; :func:`detector.checkpoint.load_model` opens any model source (preset, this format, OpenPCDet)
+and re-exports these names, so ``detector.interop`` can build on this module without a cycle.
 """
 
 from __future__ import annotations
@@ -13,20 +16,21 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import torch
+from safetensors import safe_open
+from safetensors.torch import load_file, save_file
 
 from detector.config import ConfigError, DetectorConfig
 from detector.data.io import DataError, atomic_write
-
-if TYPE_CHECKING:
-    from detector.model import PopRcnn
+from detector.model import PopRcnn
 
 __all__ = [
     "CheckpointError",
     "check_finite",
     "check_state_dict",
+    "checkpoint_paths",
     "load_checkpoint",
     "read_checkpoint_config",
     "save_checkpoint",
@@ -37,7 +41,8 @@ class CheckpointError(DataError):
     """A checkpoint that cannot be read or does not fit the model it is loaded into."""
 
 
-def _paths(path: str | os.PathLike[str]) -> tuple[Path, Path]:
+def checkpoint_paths(path: str | os.PathLike[str]) -> tuple[Path, Path]:
+    """The ``(weights.safetensors, config.json)`` pair of a checkpoint named by either file or by its stem."""
     p = Path(path)
     if p.suffix == ".json":
         p = p.with_suffix(".safetensors")
@@ -48,9 +53,7 @@ def _paths(path: str | os.PathLike[str]) -> tuple[Path, Path]:
 
 def save_checkpoint(model: PopRcnn, path: str | os.PathLike[str], extra: dict[str, str] | None = None) -> Path:
     """Write weights and config; returns the ``.safetensors`` path."""
-    from safetensors.torch import save_file
-
-    weights, cfg_path = _paths(path)
+    weights, cfg_path = checkpoint_paths(path)
     state = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
     meta = {"config": model.cfg.to_json(), "format": "pop-rcnn-workbench/1", **(extra or {})}
     weights.parent.mkdir(parents=True, exist_ok=True)
@@ -124,9 +127,7 @@ def read_checkpoint_config(path: str | os.PathLike[str]) -> DetectorConfig:
         CheckpointError: no weights file, an unreadable or invalid config, no config at all, or a ``.json`` that
             differs from the metadata (the message names the first differing field as a dotted path and both files).
     """
-    from safetensors import safe_open
-
-    weights, cfg_path = _paths(path)
+    weights, cfg_path = checkpoint_paths(path)
     if not weights.is_file():
         raise CheckpointError(f"{weights}: no such checkpoint")
     from_json = None
@@ -182,11 +183,7 @@ def load_checkpoint(
     path: str | os.PathLike[str], *, config: DetectorConfig | None = None, device: str | torch.device = "cpu"
 ) -> PopRcnn:
     """Build the model of the checkpoint's config (or ``config``) and load its weights strictly."""
-    from safetensors.torch import load_file
-
-    from detector.model import PopRcnn
-
-    weights, cfg_path = _paths(path)
+    weights, cfg_path = checkpoint_paths(path)
     cfg = config if config is not None else read_checkpoint_config(weights)
     if not weights.is_file():
         raise CheckpointError(f"{weights}: no such checkpoint")

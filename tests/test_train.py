@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -20,13 +21,16 @@ from detector.boxes import count_points_in_boxes, iou_3d
 from detector.checkpoint import load_checkpoint, save_checkpoint
 from detector.cli import UsageError
 from detector.config import PRESETS, AnchorConfig, NmsConfig, RoiHeadConfig, RpnConfig, preset
+from detector.losses import sigmoid_focal_loss, smooth_l1
 from detector.model import PopRcnn
+from detector.roi_targets import canonical_targets, corner_loss, rcnn_losses, sample_rois
+from detector.rpn_targets import assign_anchor_targets, nearest_bev_iou, rpn_losses
 from detector.stages import GroundTruth, PointBatch
 from detector.train.augment import AugmentConfig, GtDatabase, augment, build_gt_database, gt_sample
-from detector.train.loop import TrainConfig, train
+from detector.train.loop import TrainConfig, build_parser, train
 from detector.train.loop import main as train_main
-from detector.train.losses import corner_loss, rcnn_losses, rpn_losses, sigmoid_focal_loss, smooth_l1
-from detector.train.targets import assign_anchor_targets, canonical_targets, nearest_bev_iou, sample_rois
+from workbench.train import main as workbench_train
+from workbench.training import kitti_validation
 
 sys.path.insert(0, str(Path(__file__).parent))
 from conftest import synthetic_scene, tiny_config
@@ -351,10 +355,15 @@ def test_train_cli_bad_arguments(tiny_data: Path, tmp_path: Path, capsys: pytest
             ["--data", str(tiny_data), "--out", str(tmp_path / "r2"), "--resume", "--no-gt-sampling"],
             "nothing to resume",
         ),
+        (
+            ["--data", str(tiny_data), "--out", str(tmp_path / "r"), "--no-gt-sampling", "--val-every", "2"],
+            "--val-every 2: python -m detector.train has no validation; use python -m workbench.train",
+        ),
     ):
         assert train_main(argv) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and msg in err[0], (argv, err)
+    assert not (tmp_path / "r").exists()
 
 
 def _free_port() -> int:
@@ -412,10 +421,62 @@ def test_torchrun_two_processes_match_gradient_accumulation(tiny_data: Path, tmp
 
 
 def test_periodic_validation_writes_kitti_ap(tiny_data: Path, tmp_path: Path) -> None:
-    train(tiny_config(), tiny_data, tmp_path / "v", _tc(2, val_every=1, val_frames=2), progress=False)
+    validate = kitti_validation(tiny_data, frames=2)
+    train(tiny_config(), tiny_data, tmp_path / "v", _tc(2, val_every=1), progress=False, validate=validate)
     rows = (tmp_path / "v" / "val_log.csv").read_text().splitlines()
     assert rows[0] == "iteration,Car_3d_r40_moderate,Pedestrian_3d_r40_moderate,Cyclist_3d_r40_moderate"
     assert rows[1].startswith("2,") and 0.0 <= float(rows[1].split(",")[1]) <= 100.0
+
+
+def test_validation_hook_runs_every_val_every_epochs_in_eval_mode(tiny_data: Path, tmp_path: Path) -> None:
+    calls: list[tuple[int, bool, bool]] = []
+
+    def hook(model: PopRcnn, iteration: int) -> dict[str, float]:
+        calls.append((iteration, model.training, torch.is_grad_enabled()))
+        return {"score": iteration / 10} if iteration > 2 else {}  # nothing to score at the first validation
+
+    # 4 frames in batches of 2: two iterations per epoch; every epoch validates
+    model = train(tiny_config(), tiny_data, tmp_path / "h", _tc(6, val_every=1), progress=False, validate=hook)
+    assert calls == [(2, False, False), (4, False, False), (6, False, False)]
+    assert model.training  # back in training mode after each validation
+    assert (tmp_path / "h" / "val_log.csv").read_text().splitlines() == ["iteration,score", "4,0.4", "6,0.6"]
+
+
+def test_val_every_without_a_hook_fails_before_any_work(tiny_data: Path, tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="validate hook"):
+        train(tiny_config(), tiny_data, tmp_path / "n", _tc(2, val_every=1), progress=False)
+    assert not (tmp_path / "n").exists()
+
+
+def test_train_cli_defaults_are_the_train_config_defaults() -> None:
+    args = build_parser().parse_args(["--data", "d", "--out", "o"])
+    d = TrainConfig()
+    assert (args.batch_size, args.lr, args.weight_decay, args.seed, args.workers) == (
+        d.batch_size,
+        d.lr,
+        d.weight_decay,
+        d.seed,
+        d.num_workers,
+    )
+    assert (args.checkpoint_every, args.keep_every, args.val_every) == (d.checkpoint_every, d.keep_every, d.val_every)
+    assert f"(default {d.epochs})" in " ".join(build_parser().format_help().split())
+
+
+def test_workbench_train_validates_with_the_same_flags(
+    tiny_data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    base = ["--data", str(tiny_data), "--iters", "2", "--no-augment", "--val-every", "1"]
+    assert workbench_train([*base, "--out", str(tmp_path / "wb")]) == 0
+    rows = (tmp_path / "wb" / "val_log.csv").read_text().splitlines()
+    assert rows[0].startswith("iteration,Car_3d_r40_moderate") and rows[1].startswith("2,")
+    capsys.readouterr()
+    no_val = tmp_path / "noval"
+    shutil.copytree(tiny_data, no_val)
+    (no_val / "ImageSets" / "val.txt").unlink()
+    assert workbench_train([*base, "--data", str(no_val), "--out", str(tmp_path / "nv")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("python -m workbench.train: ") and "no split 'val'" in err[0], err
+    assert not (tmp_path / "nv").exists()
 
 
 def test_dataloader_workers_give_the_same_run(tiny_data: Path, tmp_path: Path) -> None:

@@ -140,10 +140,9 @@ def resolve_model(
     weights must fit exactly. An OpenPCDet checkpoint (``.pth``, or any file with ``openpcdet_cfg``) is converted with
     its model yaml (:mod:`detector.interop.openpcdet`).
     """
-    from detector.checkpoint import load_checkpoint, read_checkpoint_config
+    from detector.checkpoint import OPENPCDET_SUFFIXES, load_checkpoint, load_model, read_checkpoint_config
     from detector.config import ConfigError, preset
     from detector.interop.openpcdet import load_openpcdet
-    from detector.model import OPENPCDET_SUFFIXES, load_model
 
     if (openpcdet_cfg or cfg_root) and not checkpoint:
         raise UsageError("--openpcdet-cfg/--cfg-root need an OpenPCDet --checkpoint (.pth)")
@@ -191,8 +190,7 @@ def load_demo_model(name: str = DEFAULT_PRESET, *, device: str = "cpu"):
     """
     import warnings
 
-    from detector.checkpoint import load_checkpoint
-    from detector.model import load_model
+    from detector.checkpoint import load_checkpoint, load_model
 
     if name not in DEMO_MODELS:
         raise ValueError(f"no demo model {name!r}; choose one of {', '.join(DEMO_MODELS)}")

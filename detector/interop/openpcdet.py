@@ -10,7 +10,7 @@ An OpenPCDet model is a ``.pth`` (a training checkpoint ``{"model_state": ..., "
   ``(Cout,kz,ky,kx,Cin)``) decided once for the whole file from the first sparse conv whose Cin ≠ Cout and applied to
   every sparse conv; the release's GiraffeNeck nodes get their input blocks reordered to our concatenation order and
   its shared FC its columns reordered from (channel, level, grid) to (level, grid, channel). The result is loaded
-  strictly (:func:`detector.checkpoint.check_state_dict`), and every tensor of the file must have been used.
+  strictly (:func:`detector.weights.check_state_dict`), and every tensor of the file must have been used.
 
 Reference data and the numbers this reaches: ``../shared/interop/openpcdet/README.md`` (every stage of OpenPCDet's own
 forward; ``tests/test_openpcdet_import.py``). Known differences by design: headings are wrapped to [−π, π) here and not
@@ -28,7 +28,6 @@ from pathlib import Path
 
 import torch
 
-from detector.checkpoint import check_finite, check_state_dict, save_checkpoint
 from detector.config import DetectorConfig
 from detector.interop.openpcdet_config import (
     OpenPcdetConversion,
@@ -37,7 +36,9 @@ from detector.interop.openpcdet_config import (
     read_openpcdet_yaml,
 )
 from detector.model import PopRcnn
+from detector.ops.sparse_conv import weight_from_spconv
 from detector.pop_fuse import FuseGraph, NodeRef, build_graph
+from detector.weights import check_finite, check_state_dict, save_checkpoint
 
 __all__ = [
     "SPCONV_LAYOUTS",
@@ -247,8 +248,6 @@ def _spconv(t: torch.Tensor, layout: str, mine: torch.Tensor, name: str, where: 
             f"{where}: tensor {name!r} has shape {tuple(t.shape)}, not the {SPCONV_LAYOUTS[layout]} layout "
             f"{_spconv_shapes(mine)[layout]} of the rest of the file"
         )
-    from detector.ops.sparse_conv import weight_from_spconv
-
     return weight_from_spconv(t, layout)  # type: ignore[arg-type]
 
 

@@ -20,7 +20,6 @@ from typing import Any
 
 import yaml
 
-from detector.checkpoint import CheckpointError
 from detector.config import (
     AnchorConfig,
     Backbone3dConfig,
@@ -38,6 +37,7 @@ from detector.config import (
 )
 from detector.model import conv_out_depth
 from detector.voxelize import VoxelConfig
+from detector.weights import CheckpointError
 
 __all__ = ["OpenPcdetConversion", "OpenPcdetError", "config_from_openpcdet", "read_openpcdet_yaml"]
 

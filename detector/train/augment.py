@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm.auto import tqdm
 
 from detector.boxes import iou_bev, points_in_boxes
 from detector.data.io import DataError, atomic_write
@@ -131,8 +132,6 @@ class GtDatabase:
 
 def build_gt_database(dataset, class_names: tuple[str, ...], out_dir: str | os.PathLike[str], progress: bool = True):
     """Cut every labelled object of ``class_names`` out of a :class:`~detector.data.kitti.KittiDataset` split."""
-    from tqdm.auto import tqdm
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     entries: dict[str, list[dict]] = {n: [] for n in class_names}

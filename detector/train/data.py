@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from torch.utils.data import Dataset
+from tqdm.auto import tqdm
 
 from detector.config import DetectorConfig
 from detector.data.fov import model_points
@@ -62,8 +63,6 @@ class TrainDataset(Dataset):
     def check_frames(self, progress: bool = False) -> None:
         """Read every frame of the split once (points, labels, calibration): a bad file then stops the run before it
         starts, in one line naming the file, not hours into it (~35 ms a frame)."""
-        from tqdm.auto import tqdm
-
         for fid in tqdm(self.ds.ids, desc="checking frames", unit="frame", disable=None if progress else True):
             self.ds.frame(fid).gt()
 

@@ -20,6 +20,11 @@ The data, the GT database and (with ``--resume``) the resume point are read befo
 that stops (an error, Ctrl-C, SIGTERM) before its first resume point removes what it wrote (and the run folder, if it
 created it), so the folder holds either a resumable run or nothing of this one. A ``state.pt`` that cannot be read
 is a one-line error naming it.
+
+Validation comes in as a callable (:data:`Validation`: model, iteration → metric name → value), called every
+``val_every`` epochs and logged to ``val_log.csv``; this package never imports the workbench, whose KITTI validation
+(:func:`workbench.training.kitti_validation`) ``python -m workbench.train`` passes in. That command takes the flags of
+this one (:func:`build_parser`, :func:`main`), which refuses ``--val-every`` > 0 as it has no hook of its own.
 """
 
 from __future__ import annotations
@@ -30,13 +35,14 @@ import math
 import os
 import shutil
 import time
-from collections.abc import Iterator, Sequence
-from dataclasses import asdict, dataclass, field
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import torch
 from torch import nn
 from torch.utils.data import DataLoader, DistributedSampler
+from tqdm.auto import tqdm
 
 from detector.checkpoint import load_checkpoint, save_checkpoint
 from detector.cli import ArgumentParser, UsageError, check_device, check_output_folder, parse, run_guarded
@@ -46,7 +52,7 @@ from detector.model import PopRcnn
 from detector.train.augment import AugmentConfig, GtDatabase
 from detector.train.data import TrainDataset, collate
 
-__all__ = ["TrainConfig", "main", "train"]
+__all__ = ["TrainConfig", "Validation", "ValidationFactory", "build_parser", "main", "train"]
 
 LOSS_TERMS = ("rpn_cls", "rpn_loc", "rpn_dir", "rcnn_cls", "rcnn_reg", "rcnn_corner", "total")
 
@@ -87,6 +93,14 @@ class TrainConfig:
     """Frames of the val split used by the periodic validation."""
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     """Augmentation chain."""
+
+
+Validation = Callable[[PopRcnn, int], Mapping[str, float]]
+"""A validation hook: ``(model, iteration) -> {metric name: value}``, called with the model in eval mode under
+``torch.no_grad``; an empty mapping (nothing to score) writes no row."""
+
+ValidationFactory = Callable[[str | os.PathLike[str], TrainConfig], Validation]
+"""Builds the :data:`Validation` of a run from its dataset folder and :class:`TrainConfig` (e.g. ``val_frames``)."""
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -177,14 +191,19 @@ def train(
     gt_database: str | os.PathLike[str] | None = None,
     stop_after: int | None = None,
     progress: bool = True,
+    validate: Validation | None = None,
 ) -> PopRcnn:
     """Train ``cfg`` on ``data``'s train split into the run folder ``out`` (see the module docstring).
 
     ``stop_after`` ends the process's work after that many iterations of this call (to test interruption); the run
-    folder then resumes from there.
-    """
-    from tqdm.auto import tqdm
+    folder then resumes from there. ``validate`` is called every ``tc.val_every`` epochs on rank 0 and its metrics
+    are appended to ``val_log.csv`` (one row per validation, ``iteration`` first).
 
+    Raises:
+        ValueError: ``tc.val_every`` > 0 without a ``validate`` hook.
+    """
+    if tc.val_every and validate is None:
+        raise ValueError(f"val_every={tc.val_every} needs a validate hook (e.g. workbench.training.kitti_validation)")
     dist = init_distributed(device)
     out = Path(out)
     if not Path(data).is_dir():
@@ -280,8 +299,8 @@ def train(
                     run.saved = True
                 if tc.keep_every and it % tc.keep_every == 0 and dist.main:
                     save_checkpoint(model, out / f"iter_{it:06d}.safetensors")
-                if end_of_epoch and tc.val_every and (it // per_epoch) % tc.val_every == 0 and dist.main:
-                    _validate(model, data, tc, out, it, dist)
+                if validate and end_of_epoch and tc.val_every and (it // per_epoch) % tc.val_every == 0 and dist.main:
+                    _log_validation(model, validate, it, out)
                 if stop_after is not None and done_here >= stop_after:
                     finished = True
                     return model
@@ -423,41 +442,17 @@ def _save_state(model: PopRcnn, opt, sched, gen: torch.Generator, it: int, out: 
         torch.save(state, f)
 
 
-def _validate(model: PopRcnn, data: str | os.PathLike[str], tc: TrainConfig, out: Path, it: int, dist: Dist) -> None:
-    """KITTI 3D AP R40 (Moderate) per class on the first ``val_frames`` frames of the val split, logged to CSV."""
-    from detector.data.fov import model_points
-    from detector.data.kitti import KittiDataset
-
-    try:
-        from workbench.analysis.kitti_ap import evaluate_kitti
-        from workbench.analysis.matching import FrameRecord, build_inputs
-        from workbench.evaluate import detections_to_kitti
-    except ImportError:  # the workbench is an optional part of the install
-        return
-    try:
-        ds = KittiDataset(data, split="val")
-    except DataError:
-        return
+def _log_validation(model: PopRcnn, validate: Validation, it: int, out: Path) -> None:
+    """Run the hook in eval mode without gradients, append its metrics to ``val_log.csv`` and print them."""
     model.eval()
-    records = []
-    with torch.no_grad():
-        for fid in ds.ids[: tc.val_frames]:
-            fr = ds.frame(fid)
-            if fr.calib is None or fr.objects is None:
-                continue
-            det = model.detect(model_points(fr.points, fr.calib, fr.files.points, model.cfg.data)[0]).detections
-            names = [model.cfg.class_names[int(k) - 1] for k in det.labels.tolist()]
-            preds = detections_to_kitti(det.boxes.cpu().numpy(), det.scores.cpu().numpy(), names, fr.calib)
-            records.append(FrameRecord(fid, fr.objects, preds, fr.calib))
-    model.train()
-    if not records:
+    try:
+        with torch.no_grad():
+            metrics = dict(validate(model, it))
+    finally:
+        model.train()
+    if not metrics:
         return
-    res = evaluate_kitti(
-        build_inputs(records), categories=model.cfg.class_names, metrics=("3d",), overlap_sets=("strict",)
-    )
-    row = {"iteration": it}
-    for c in model.cfg.class_names:
-        row[f"{c}_3d_r40_moderate"] = round(float(res.get("3d", c, "Moderate").ap_r40), 2)
+    row = {"iteration": it, **metrics}
     path = out / "val_log.csv"
     new = not path.exists()
     with open(path, "a", newline="") as f:
@@ -473,28 +468,65 @@ def _validate(model: PopRcnn, data: str | os.PathLike[str], tc: TrainConfig, out
 # ----------------------------------------------------------------------------------------------------------------------
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point; returns the exit status."""
-    p = ArgumentParser(prog="python -m detector.train", description="Train a POP-RCNN / Voxel-RCNN preset.")
+PROG = "python -m detector.train"
+_DEFAULTS = TrainConfig()  # every default of the CLI is the dataclass's
+
+
+def build_parser(prog: str = PROG) -> ArgumentParser:
+    """The train command line, shared by ``python -m detector.train`` and ``python -m workbench.train``."""
+    d = _DEFAULTS
+    p = ArgumentParser(prog=prog, description="Train a POP-RCNN / Voxel-RCNN preset.")
     p.add_argument("--preset", default="pop_rcnn_v_lite", help="detector preset (python -m detector.summary lists)")
     p.add_argument("--data", required=True, help="KITTI-layout dataset root with ImageSets/train.txt")
     p.add_argument("--out", required=True, help="run folder (logs, checkpoints)")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--epochs", type=int, help="passes over the train split (default 80)")
+    g.add_argument("--epochs", type=int, help=f"passes over the train split (default {d.epochs})")
     g.add_argument("--iters", type=int, help="total iterations (instead of epochs)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last resume point")
-    p.add_argument("--batch-size", type=int, default=2)
-    p.add_argument("--lr", type=float, default=0.01)
-    p.add_argument("--weight-decay", type=float, default=0.01)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workers", type=int, default=0, help="DataLoader workers per process")
-    p.add_argument("--checkpoint-every", type=int, default=100, help="iterations between resume points (100)")
-    p.add_argument("--keep-every", type=int, default=0, help="iterations between kept iter_N.safetensors (0 = none)")
-    p.add_argument("--val-every", type=int, default=0, help="epochs between validations on the val split (0 = off)")
+    p.add_argument(
+        "--batch-size", type=int, default=d.batch_size, help=f"frames per iteration (default {d.batch_size})"
+    )
+    p.add_argument("--lr", type=float, default=d.lr, help=f"peak learning rate (default {d.lr})")
+    p.add_argument("--weight-decay", type=float, default=d.weight_decay, help=f"default {d.weight_decay}")
+    p.add_argument("--seed", type=int, default=d.seed, help=f"default {d.seed}")
+    p.add_argument("--workers", type=int, default=d.num_workers, help="DataLoader workers per process")
+    p.add_argument(
+        "--checkpoint-every",
+        type=int,
+        default=d.checkpoint_every,
+        help=f"iterations between resume points ({d.checkpoint_every})",
+    )
+    p.add_argument(
+        "--keep-every",
+        type=int,
+        default=d.keep_every,
+        help=f"iterations between kept iter_N.safetensors ({d.keep_every} = none)",
+    )
+    p.add_argument(
+        "--val-every",
+        type=int,
+        default=d.val_every,
+        help=f"epochs between validations on the val split ({d.val_every} = off; needs python -m workbench.train)",
+    )
     p.add_argument("--no-augment", action="store_true", help="no augmentation at all")
     p.add_argument("--no-gt-sampling", action="store_true", help="augment without GT database sampling")
     p.add_argument("--gt-database", help="GT database folder (default DATA/gt_database)")
     p.add_argument("--device", default="cpu")
+    return p
+
+
+def main(
+    argv: Sequence[str] | None = None, *, make_validation: ValidationFactory | None = None, prog: str = PROG
+) -> int:
+    """Parse the train command line and train; returns the exit status.
+
+    Args:
+        argv: arguments (default ``sys.argv[1:]``).
+        make_validation: builds the validation hook of ``--val-every`` (none here: ``--val-every`` > 0 is then a
+            usage error pointing to ``python -m workbench.train``, which passes one).
+        prog: the command's name in messages.
+    """
+    p = build_parser(prog)
     args = parse(p, argv)
 
     def body() -> int:
@@ -505,6 +537,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         for name in ("batch_size", "workers", "checkpoint_every", "keep_every", "val_every"):
             if getattr(args, name) < (0 if name in ("workers", "keep_every", "val_every") else 1):
                 raise UsageError(f"--{name.replace('_', '-')} must be positive")
+        if args.val_every and make_validation is None:
+            raise UsageError(
+                f"--val-every {args.val_every}: {prog} has no validation; use python -m workbench.train (same flags)"
+            )
         if (args.epochs is not None and args.epochs < 1) or (args.iters is not None and args.iters < 1):
             raise UsageError("--epochs/--iters must be at least 1")
         if not (math.isfinite(args.lr) and args.lr > 0):
@@ -519,7 +555,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.no_augment:
             aug = AugmentConfig(gt_sampling=False, flip=False, rotation=0.0, scaling=(1.0, 1.0))
         tc = TrainConfig(
-            epochs=args.epochs or 80,
             iters=args.iters,
             batch_size=args.batch_size,
             lr=args.lr,
@@ -531,8 +566,20 @@ def main(argv: Sequence[str] | None = None) -> int:
             val_every=args.val_every,
             augment=aug,
         )
+        if args.epochs is not None:
+            tc = replace(tc, epochs=args.epochs)
+        validate = make_validation(args.data, tc) if make_validation is not None and tc.val_every else None
         try:
-            train(cfg, args.data, args.out, tc, resume=args.resume, device=args.device, gt_database=args.gt_database)
+            train(
+                cfg,
+                args.data,
+                args.out,
+                tc,
+                resume=args.resume,
+                device=args.device,
+                gt_database=args.gt_database,
+                validate=validate,
+            )
         except KeyboardInterrupt as e:
             if (Path(args.out) / "state.pt").is_file():  # a resume point was written: the run folder is kept
                 e.note = f"{args.out} keeps its last resume point; add --resume to continue"  # type: ignore[attr-defined]

@@ -25,8 +25,11 @@ from typing import Any
 
 import torch
 from torch import nn
+from tqdm.auto import tqdm
 
+from detector.checkpoint import load_checkpoint, save_checkpoint
 from detector.cli import ArgumentParser, UsageError, check_device, check_output_file, parse, run_guarded
+from detector.data.kitti import KittiDataset
 from detector.stages import PointBatch
 
 __all__ = ["main", "update_bn_stats"]
@@ -38,8 +41,6 @@ def update_bn_stats(model: nn.Module, batches: Iterable[PointBatch], *, progress
     Returns the number of batches used. The model comes back in the train/eval mode it was in, with its BN momenta
     restored; without any batch its statistics are left as they were.
     """
-    from tqdm.auto import tqdm
-
     bns = [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
     saved = [(m.momentum, m.running_mean.clone(), m.running_var.clone(), m.num_batches_tracked.clone()) for m in bns]
     was_training = model.training
@@ -72,8 +73,6 @@ def frame_batches(
 
     The dataset is opened (and a bad folder or split reported) at the call; frames are read as the batches are taken.
     """
-    from detector.data.kitti import KittiDataset
-
     ds = KittiDataset(data, split=split)
     ids = ds.ids[:frames]
 
@@ -122,8 +121,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parse(p, argv)
 
     def body() -> int:
-        from detector.checkpoint import load_checkpoint, save_checkpoint
-
         batches = open_bn_frames(args)
         model = load_checkpoint(args.checkpoint, device=args.device)
         n = recompute_bn(model, batches, args)
@@ -135,6 +132,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    import sys
-
-    sys.exit(main())
+    raise SystemExit(main())

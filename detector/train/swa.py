@@ -21,15 +21,13 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from torch.optim.swa_utils import AveragedModel
 
+from detector.checkpoint import load_checkpoint, save_checkpoint
 from detector.cli import ArgumentParser, UsageError, parse, run_guarded
+from detector.model import PopRcnn
 from detector.train.precise_bn import add_bn_arguments, open_bn_frames, recompute_bn
-
-if TYPE_CHECKING:
-    from detector.model import PopRcnn
 
 __all__ = ["average_checkpoints", "main"]
 
@@ -45,8 +43,6 @@ def average_checkpoints(paths: Sequence[str | Path], device: str = "cpu") -> Pop
         UsageError: no checkpoint, or checkpoints of different detector configs.
         CheckpointError: a missing or unreadable checkpoint.
     """
-    from detector.checkpoint import load_checkpoint
-
     if not paths:
         raise UsageError("give at least one checkpoint to average")
     first = load_checkpoint(paths[0], device=device)
@@ -71,8 +67,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parse(p, argv)
 
     def body() -> int:
-        from detector.checkpoint import save_checkpoint
-
         batches = open_bn_frames(args)
         model = average_checkpoints(args.checkpoints, args.device)
         recompute_bn(model, batches, args)
@@ -86,6 +80,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    import sys
-
-    sys.exit(main())
+    raise SystemExit(main())

@@ -1,0 +1,27 @@
+"""``python -m workbench.train``: ``python -m detector.train`` with periodic KITTI validation (``--val-every N``).
+
+Same flags as ``python -m detector.train`` (one parser, :func:`detector.train.loop.build_parser`); every ``N`` epochs
+the model is scored on the first ``val_frames`` frames of the dataset's ``val`` split
+(:func:`workbench.training.kitti_validation`) and the row appended to ``RUN_DIR/val_log.csv``. Works under
+``torchrun`` as the detector's command does (rank 0 validates).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from detector.train.loop import main as train_main
+from workbench.training import validation_for_run
+
+__all__ = ["main"]
+
+PROG = "python -m workbench.train"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the exit status."""
+    return train_main(argv, make_validation=validation_for_run, prog=PROG)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,58 @@
+"""KITTI validation while training: the hook that ``python -m workbench.train`` gives :func:`detector.train.loop.train`.
+
+The detector's training loop takes validation as a callable and never imports the workbench (ARCHITECTURE.md §6);
+this module builds that callable from the workbench's evaluation: detect on the first ``frames`` frames of the
+dataset's ``val`` split (each cropped to the model's input as in :func:`detector.data.fov.model_points`) and score
+KITTI 3D AP R40, Moderate, strict overlaps, per class of the model (`../shared/reference/EVALUATION.md` §1). The loop
+logs the result to ``val_log.csv`` as ``<class>_3d_r40_moderate`` columns, rounded to 0.01.
+"""
+
+from __future__ import annotations
+
+import os
+
+from detector.data.fov import model_points
+from detector.data.kitti import KittiDataset
+from detector.data.predictions import detections_to_kitti_objects
+from detector.model import PopRcnn
+from detector.train.loop import TrainConfig, Validation
+from workbench.analysis.kitti_ap import evaluate_kitti
+from workbench.analysis.matching import FrameRecord, build_inputs
+
+__all__ = ["kitti_validation", "validation_for_run"]
+
+
+def kitti_validation(data: str | os.PathLike[str], frames: int = TrainConfig.val_frames) -> Validation:
+    """The validation hook on the first ``frames`` frames of ``data``'s ``val`` split.
+
+    The split is opened here, so a dataset without one fails before training starts. Frames without labels or
+    calibration are skipped; with none left the hook returns no metrics (the loop then logs nothing).
+
+    Raises:
+        DatasetError: ``data`` has no readable ``val`` split (one line naming the splits it has).
+    """
+    ds = KittiDataset(data, split="val")
+    ids = ds.ids[:frames]
+
+    def validate(model: PopRcnn, iteration: int) -> dict[str, float]:
+        """3D AP R40 (Moderate) per class at ``iteration``, e.g. ``{"Car_3d_r40_moderate": 71.3, ...}``."""
+        records = []
+        for fid in ids:
+            fr = ds.frame(fid)
+            if fr.calib is None or fr.objects is None:
+                continue
+            det = model.detect(model_points(fr.points, fr.calib, fr.files.points, model.cfg.data)[0]).detections
+            preds = detections_to_kitti_objects(det, model.cfg.class_names, fr.calib)
+            records.append(FrameRecord(fid, fr.objects, preds, fr.calib))
+        if not records:
+            return {}
+        names = model.cfg.class_names
+        res = evaluate_kitti(build_inputs(records), categories=names, metrics=("3d",), overlap_sets=("strict",))
+        return {f"{c}_3d_r40_moderate": round(float(res.get("3d", c, "Moderate").ap_r40), 2) for c in names}
+
+    return validate
+
+
+def validation_for_run(data: str | os.PathLike[str], tc: TrainConfig) -> Validation:
+    """:func:`kitti_validation` on ``tc.val_frames`` frames (a :data:`detector.train.loop.ValidationFactory`)."""
+    return kitti_validation(data, tc.val_frames)
