@@ -15,7 +15,13 @@ import torch
 from detector.boxes import corners
 from detector.data import io
 from detector.data.kitti import KittiDataset, labels_to_lidar
-from detector.data.predictions import detections_to_kitti, project_boxes_to_image, read_predictions
+from detector.data.predictions import (
+    detections_to_kitti,
+    detections_to_kitti_objects,
+    project_boxes_to_image,
+    read_predictions,
+)
+from detector.stages import Detections
 from workbench.analysis.breakdown import CSV_COLUMNS, METRIC_NAMES, metrics_table, recall_by_points
 from workbench.analysis.matching import FrameRecord, build_inputs
 from workbench.analysis.waymo_ap import evaluate_waymo
@@ -105,6 +111,21 @@ def test_result_lines_round_trip_to_the_same_lidar_boxes(tmp_path: Path) -> None
         assert (depth > 0).all()
         assert o.bbox[0] <= max(uv[:, 0].min(), 0) + 1e-6 and o.bbox[2] >= min(uv[:, 0].max(), 1241) - 1e-6
         assert o.bbox[1] <= max(uv[:, 1].min(), 0) + 1e-6 and o.bbox[3] >= min(uv[:, 1].max(), 374) - 1e-6
+
+
+def test_detections_to_kitti_objects_names_the_labels_of_a_detections() -> None:
+    boxes, names, _ = scene(np.random.default_rng(3), 3)
+    classes = ("Car", "Pedestrian", "Cyclist")
+    det = Detections(
+        boxes=torch.from_numpy(boxes).float(),
+        scores=torch.tensor([0.9, 0.5, 0.2]),
+        labels=torch.tensor([classes.index(n) + 1 for n in names]),
+        batch_index=torch.zeros(3, dtype=torch.long),
+        roi_index=torch.arange(3),
+    )
+    got = detections_to_kitti_objects(det, classes, CALIB)
+    want = detections_to_kitti(det.boxes.numpy(), det.scores.numpy(), names, CALIB)
+    assert [o.type for o in got] == list(names) and got == want
 
 
 def test_projection_clips_behind_the_camera() -> None:
