@@ -24,6 +24,8 @@ import threading
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 
+import torch
+
 from detector.config import ConfigError
 from detector.data.io import DataError
 
@@ -278,8 +280,6 @@ def check_device(device: str, flag: str = "--device") -> None:
     Raises:
         UsageError: e.g. ``--device cuda: CUDA is not available on this machine``.
     """
-    import torch
-
     try:
         dev = torch.device(device)
     except (RuntimeError, ValueError):
