@@ -8,11 +8,12 @@ working. OpenPCDet ``.pth`` files go through :mod:`detector.interop.openpcdet`, 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import torch
 
-from detector.config import DetectorConfig, preset
+from detector.config import ConfigError, DetectorConfig, apply_overrides, preset
 from detector.interop.openpcdet import load_openpcdet
 from detector.model import PopRcnn
 from detector.weights import (
@@ -35,6 +36,7 @@ __all__ = [
     "load_model",
     "read_checkpoint_config",
     "save_checkpoint",
+    "with_overrides",
 ]
 
 OPENPCDET_SUFFIXES = (".pth", ".pt", ".ckpt")
@@ -47,13 +49,15 @@ def load_model(
     device: str | torch.device = "cpu",
     openpcdet_cfg: str | Path | None = None,
     cfg_root: str | Path | None = None,
+    overrides: Sequence[str] = (),
 ) -> PopRcnn:
     """A model in eval mode from a preset name, a :class:`DetectorConfig`, or a checkpoint path.
 
     A preset gives untrained weights; ``.safetensors`` checkpoints are loaded with :func:`load_checkpoint`; an
     OpenPCDet checkpoint (``.pth``) is converted on the fly with its model yaml ``openpcdet_cfg`` (default: the
     ``.yaml`` of the same stem beside it; ``cfg_root``: OpenPCDet's ``tools/`` folder for its ``_BASE_CONFIG_``), see
-    :mod:`detector.interop.openpcdet`.
+    :mod:`detector.interop.openpcdet`. ``overrides`` (``--set`` items, ``head.score_thresh=0.05``) change the
+    config, see :func:`with_overrides`.
     """
     if isinstance(preset_or_checkpoint, DetectorConfig):
         model = PopRcnn(preset_or_checkpoint)
@@ -64,5 +68,24 @@ def load_model(
         elif name.endswith((".safetensors", ".json")) or Path(name).exists():
             model = load_checkpoint(name)
         else:
-            model = PopRcnn(preset(name))
-    return model.to(device).eval()
+            model = PopRcnn(apply_overrides(preset(name), overrides))
+    return with_overrides(model, overrides).to(device).eval()
+
+
+def with_overrides(model: PopRcnn, overrides: Sequence[str]) -> PopRcnn:
+    """``model`` with config fields set by ``--set`` items (:func:`detector.config.apply_overrides`), same weights.
+
+    Settings that keep the network's shape (score threshold, NMS, FOV crop, ...) give a new model holding the same
+    weights; a setting that changes a layer's shape raises :class:`ConfigError`, since the weights cannot fit it.
+    """
+    cfg = apply_overrides(model.cfg, overrides)
+    if cfg == model.cfg:
+        return model
+    new = PopRcnn(cfg).to(next(model.parameters()).device)
+    try:
+        new.load_state_dict(model.state_dict(), strict=True)
+    except RuntimeError as e:
+        detail = str(e).strip().splitlines()[-1].strip()
+        sets = " ".join(overrides)
+        raise ConfigError(f"--set {sets}: changes the network, so the weights do not fit ({detail})") from None
+    return new.train(model.training)

@@ -13,9 +13,9 @@ from collections.abc import Sequence
 
 from torch import nn
 
-from detector.checkpoint import OPENPCDET_SUFFIXES, load_checkpoint
-from detector.cli import ArgumentParser, UsageError, add_openpcdet_arguments, parse, run_guarded
-from detector.config import PRESETS, ConfigError, preset
+from detector.checkpoint import OPENPCDET_SUFFIXES, load_checkpoint, with_overrides
+from detector.cli import ArgumentParser, UsageError, add_openpcdet_arguments, add_set_argument, parse, run_guarded
+from detector.config import PRESETS, apply_overrides, preset
 from detector.interop.openpcdet import SPCONV_LAYOUTS, load_openpcdet
 from detector.model import PopRcnn
 
@@ -55,13 +55,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     add_openpcdet_arguments(parser)
     parser.add_argument("--depth", type=int, default=1, help="module nesting shown (default 1)")
     parser.add_argument("--config", action="store_true", help="also print the full config")
+    add_set_argument(parser)
     args = parse(parser, argv)
 
     def body() -> int:
         notes: list[str] = []
         if args.checkpoint and (args.checkpoint.lower().endswith(OPENPCDET_SUFFIXES) or args.openpcdet_cfg):
             model, conv = load_openpcdet(args.checkpoint, args.openpcdet_cfg, cfg_root=args.cfg_root)
-            cfg = model.cfg
             notes = [
                 f"imported from OpenPCDet {args.checkpoint} with {conv.yaml_path} "
                 f"(sparse-conv weights in the {SPCONV_LAYOUTS[conv.spconv_layout]} layout)",
@@ -71,13 +71,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise UsageError("--openpcdet-cfg/--cfg-root need an OpenPCDet --checkpoint (.pth)")
         elif args.checkpoint:  # the whole checkpoint is read and checked, not only its config
             model = load_checkpoint(args.checkpoint)
-            cfg = model.cfg
-        else:
-            try:
-                cfg = preset(args.preset)
-            except ConfigError as e:
-                raise UsageError(str(e)) from None
-            model = PopRcnn(cfg)
+        else:  # a preset's fields may change its shape (--set fuse.depth=9): it has no weights to fit
+            model = PopRcnn(apply_overrides(preset(args.preset), args.overrides))
+        model = with_overrides(model, args.overrides)
+        cfg = model.cfg
         print(f"{cfg.name}: {', '.join(cfg.class_names)}")
         for note in notes:
             print(f"  {note}")

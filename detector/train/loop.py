@@ -45,8 +45,16 @@ from torch.utils.data import DataLoader, DistributedSampler
 from tqdm.auto import tqdm
 
 from detector.checkpoint import load_checkpoint, save_checkpoint
-from detector.cli import ArgumentParser, UsageError, check_device, check_output_folder, parse, run_guarded
-from detector.config import ConfigError, DetectorConfig, preset
+from detector.cli import (
+    ArgumentParser,
+    UsageError,
+    add_set_argument,
+    check_device,
+    check_output_folder,
+    parse,
+    run_guarded,
+)
+from detector.config import DetectorConfig, apply_overrides, preset
 from detector.data.io import DataError, atomic_write
 from detector.model import PopRcnn
 from detector.train.augment import AugmentConfig, GtDatabase
@@ -512,6 +520,7 @@ def build_parser(prog: str = PROG) -> ArgumentParser:
     p.add_argument("--no-gt-sampling", action="store_true", help="augment without GT database sampling")
     p.add_argument("--gt-database", help="GT database folder (default DATA/gt_database)")
     p.add_argument("--device", default="cpu")
+    add_set_argument(p)
     return p
 
 
@@ -530,10 +539,7 @@ def main(
     args = parse(p, argv)
 
     def body() -> int:
-        try:
-            cfg = preset(args.preset)
-        except ConfigError as e:
-            raise UsageError(str(e)) from None
+        cfg = apply_overrides(preset(args.preset), args.overrides)
         for name in ("batch_size", "workers", "checkpoint_every", "keep_every", "val_every"):
             if getattr(args, name) < (0 if name in ("workers", "keep_every", "val_every") else 1):
                 raise UsageError(f"--{name.replace('_', '-')} must be positive")
