@@ -6,21 +6,26 @@ import math
 
 import numpy as np
 import pytest
+import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from detector.boxes import iou_3d, iou_bev
 from detector.data.io import Calibration, KittiObject
 from workbench.analysis.matching import (
+    DEFAULT_MATCH_IOU,
+    MATCH_IOU,
     EvalInputs,
     FrameRecord,
     ObjectTable,
     build_inputs,
-    connected_components,
     frame_pairs,
     match_frame,
+    match_threshold,
+    overlap_matrix,
     pair_overlaps,
-    sequential_match,
 )
+from workbench.analysis.metric_matchers import connected_components, sequential_match
 
 
 def test_frame_pairs_enumerates_exactly_the_same_frame_pairs() -> None:
@@ -108,6 +113,32 @@ def test_match_frame_score_order_and_threshold() -> None:
     assert m.iou[0] == pytest.approx(3.8 / 4.2)
     empty = match_frame(np.zeros((0, 7)), pred, np.ones(3), 0.5)
     assert empty.num_fp == 3 and empty.gt_pred.size == 0
+
+
+@pytest.mark.parametrize("kind", ["bev", "3d"])
+def test_overlap_matrix_is_the_exact_iou_and_feeds_match_frame(kind: str) -> None:
+    rng = np.random.default_rng(1)
+    centres = np.column_stack([rng.uniform(0, 8, (5, 2)), rng.uniform(-0.3, 0.3, 5)])
+    gt = np.column_stack([centres, np.tile([4, 2, 1.5], (5, 1)), rng.uniform(-3, 3, 5)])
+    pred = gt[[0, 0, 2, 4]] + np.r_[0.3, 0.2, 0.1, 0, 0, 0, 0.1]
+    ov = overlap_matrix(pred, gt, kind)
+    fn = iou_bev if kind == "bev" else iou_3d
+    np.testing.assert_allclose(ov, fn(torch.from_numpy(pred), torch.from_numpy(gt)).numpy(), atol=1e-9)
+    assert overlap_matrix(np.zeros((0, 7)), gt, kind).shape == (0, 5)
+    scores = np.array([0.2, 0.9, 0.5, 0.7])
+    a = match_frame(gt, pred, scores, 0.5, kind=kind)
+    b = match_frame(gt, pred, scores, 0.5, kind=kind, overlaps=ov)
+    assert a.pred_gt.tolist() == b.pred_gt.tolist() and a.gt_pred.tolist() == b.gt_pred.tolist()
+    assert a.pred_gt[1] == 0 and a.pred_gt[0] != 0  # the better-scored copy takes the shared ground truth
+    with pytest.raises(ValueError, match="overlaps must be"):
+        match_frame(gt, pred, scores, 0.5, overlaps=ov.T)
+    with pytest.raises(ValueError, match="scores"):
+        match_frame(gt, pred, scores[:2], 0.5)
+
+
+def test_match_threshold_reads_the_one_table() -> None:
+    assert MATCH_IOU == {"Car": 0.7, "Pedestrian": 0.5, "Cyclist": 0.5}
+    assert [match_threshold(c) for c in ("Car", "Pedestrian", "Van")] == [0.7, 0.5, DEFAULT_MATCH_IOU]
 
 
 def test_object_table_validation() -> None:

@@ -11,9 +11,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from detector.boxes import iou_3d
-from workbench.analysis.matching import EvalInputs, ObjectTable, max_weight_matching
+from workbench.analysis.matching import MATCH_IOU, EvalInputs, ObjectTable
+from workbench.analysis.metric_matchers import max_weight_matching
 from workbench.analysis.waymo_ap import (
-    IOU_THRESHOLDS,
     SCORE_CUTOFFS,
     evaluate_waymo,
     heading_accuracy,
@@ -220,7 +220,7 @@ def ref_counts(
     frames: list[dict], cls: str, shard: int | None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """tp, fp, fn_L1, fn_L2 per cutoff: per frame, per cutoff, the best matching by brute force."""
-    thr = np.float32(IOU_THRESHOLDS[cls])
+    thr = np.float32(MATCH_IOU[cls])
     n = len(SCORE_CUTOFFS)
     tp, fp, fn1, fn2 = (np.zeros(n, np.int64) for _ in range(4))
 

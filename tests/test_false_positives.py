@@ -10,12 +10,13 @@ import pandas as pd
 import pytest
 
 from detector.data import io
+from detector.stages import Detections
 from workbench.analysis.false_positives import (
     ERROR_TYPES,
     FIX_TYPES,
     STATUSES,
     ErrorConfig,
-    FrameInput,
+    FrameDetections,
     attribute_frame,
     attribute_frames,
     average_precision,
@@ -23,6 +24,7 @@ from workbench.analysis.false_positives import (
     false_positive_table,
     miss_table,
 )
+from workbench.analysis.matching import DEFAULT_MATCH_IOU, MATCH_IOU, match_frame, match_threshold
 from workbench.evaluate import detections_to_kitti
 from workbench.fp import main
 
@@ -58,10 +60,10 @@ DETS = [
 ]
 
 
-def each_type_frame(points: bool = True) -> FrameInput:
+def each_type_frame(points: bool = True) -> FrameDetections:
     rng = np.random.default_rng(0)
     pts = np.concatenate([fill(GT[0], 50, rng), fill(DETS[5][0], 40, rng)]) if points else None
-    return FrameInput(
+    return FrameDetections(
         "000000",
         np.array(GT),
         GT_NAMES,
@@ -85,7 +87,7 @@ def test_one_error_of_each_type(iou: str) -> None:
 
 
 def test_bev_and_3d_differ_on_a_height_offset() -> None:
-    f = FrameInput("f", np.array([box(10, 0)]), ["Car"], np.array([box(10, 0, z=-0.2)]), ["Car"], np.array([0.9]))
+    f = FrameDetections("f", np.array([box(10, 0)]), ["Car"], np.array([box(10, 0, z=-0.2)]), ["Car"], np.array([0.9]))
     assert statuses(attribute_frame(f, ErrorConfig(iou="bev"))) == ["TP"]
     assert statuses(attribute_frame(f, ErrorConfig(iou="3d"))) == ["Loc"]  # z overlap 0.75 / 1.5: IoU 1/3
 
@@ -93,20 +95,20 @@ def test_bev_and_3d_differ_on_a_height_offset() -> None:
 def test_duplicates_misses_and_frames_without_gt() -> None:
     g = np.array([box(10, 0), box(10, 6)])
     d = np.array([box(10, 0), box(10.1, 0), box(10, 0.1), box(10, 6)])
-    f = FrameInput("f", g, ["Car", "Car"], d, ["Car"] * 4, np.array([0.5, 0.9, 0.7, 0.3]))
+    f = FrameDetections("f", g, ["Car", "Car"], d, ["Car"] * 4, np.array([0.5, 0.9, 0.7, 0.3]))
     fe = attribute_frame(f)
     # best score first takes GT0; the exact box (0.5) and the 0.7 one are duplicates
     assert statuses(fe) == ["Dupe", "TP", "Dupe", "TP"]
-    empty = FrameInput("e", np.zeros((0, 7)), [], d[:2], ["Car", "Pedestrian"], np.array([0.5, 0.4]))
+    empty = FrameDetections("e", np.zeros((0, 7)), [], d[:2], ["Car", "Pedestrian"], np.array([0.5, 0.4]))
     assert statuses(attribute_frame(empty)) == ["Bkg", "Bkg"]
-    only_gt = FrameInput("g", g, ["Car", "Van"], np.zeros((0, 7)), [], np.zeros(0))
+    only_gt = FrameDetections("g", g, ["Car", "Van"], np.zeros((0, 7)), [], np.zeros(0))
     fe = attribute_frame(only_gt)
     assert fe.gt_status.tolist() == [-1, -3]  # a Van is not an evaluated class: never a Miss
     assert miss_table([fe])["category"].tolist() == ["Car"]
 
 
 def test_non_evaluated_predictions_are_dropped_and_other_class_gt_gives_cls() -> None:
-    f = FrameInput("f", np.array([box(10, 0)]), ["Van"], np.array([box(10, 0)] * 2), ["Car", "Tram"], np.ones(2))
+    f = FrameDetections("f", np.array([box(10, 0)]), ["Van"], np.array([box(10, 0)] * 2), ["Car", "Tram"], np.ones(2))
     fe = attribute_frame(f)
     assert statuses(fe) == ["Cls"]  # the Car prediction on a Van (Van threshold: default 0.5)
     assert fe.pred_names.tolist() == ["Car"]
@@ -132,14 +134,14 @@ def test_possibly_unlabelled_flag_rule() -> None:
 # ------------------------------------------------------------------------------------------------ AP and ΔAP
 
 
-def dap_of(frames: list[FrameInput], cls: str = "Car", rng_name: str = "all") -> dict[str, tuple[float, float]]:
+def dap_of(frames: list[FrameDetections], cls: str = "Car", rng_name: str = "all") -> dict[str, tuple[float, float]]:
     t = delta_ap(attribute_frames(frames))
     sel = t[(t["category"] == cls) & (t["range"] == rng_name)].set_index("error_type")
     return {k: (float(sel.loc[k, "ap"]), float(sel.loc[k, "delta_ap"])) for k in FIX_TYPES}
 
 
-def car_frame(dets: list[tuple[list, float]], gts: list[list]) -> FrameInput:
-    return FrameInput(
+def car_frame(dets: list[tuple[list, float]], gts: list[list]) -> FrameDetections:
+    return FrameDetections(
         "f",
         np.array(gts).reshape(-1, 7),
         ["Car"] * len(gts),
@@ -179,7 +181,7 @@ def test_delta_ap_of_each_fixed_type_by_hand() -> None:
     d = dap_of([car_frame([(a, 0.9)], [a, b])])
     assert d["Miss"] == pytest.approx((50.0, 50.0))
     # Cls: a Pedestrian box on a car; fixing it turns it into the car's TP
-    f = FrameInput("f", np.array([a]), ["Car"], np.array([a]), ["Pedestrian"], np.array([0.9]))
+    f = FrameDetections("f", np.array([a]), ["Car"], np.array([a]), ["Pedestrian"], np.array([0.9]))
     d = dap_of([f])
     assert d["Cls"] == (0.0, 100.0) and d["Loc"][1] == 0.0
     t = delta_ap(attribute_frames([f]))
@@ -195,7 +197,7 @@ def test_loc_fix_takes_only_the_best_error_per_gt() -> None:
     assert d["Loc"] == (0.0, 100.0)
 
 
-def random_frames(seed: int, n: int = 6) -> list[FrameInput]:
+def random_frames(seed: int, n: int = 6) -> list[FrameDetections]:
     rng = np.random.default_rng(seed)
     names = ["Car", "Pedestrian", "Cyclist", "Van"]
     dims = {"Car": CAR, "Pedestrian": PED, "Cyclist": (1.8, 0.6, 1.7), "Van": (5.0, 2.0, 2.2)}
@@ -215,7 +217,7 @@ def random_frames(seed: int, n: int = 6) -> list[FrameInput]:
             db.append(box(rng.uniform(3, 70), rng.uniform(-30, 30), dims[c]))
             dn.append(c)
         out.append(
-            FrameInput(
+            FrameDetections(
                 f"{i:06d}", np.array(gb).reshape(-1, 7), gn, np.array(db).reshape(-1, 7), dn, rng.uniform(0, 1, len(db))
             )
         )
@@ -377,7 +379,7 @@ def test_cli_detector_path_adds_dadcs_columns(tmp_path: Path, monkeypatch: pytes
 
     import torch
 
-    import workbench.inspect
+    import workbench.fp
     from detector.config import DataConfig
 
     make_split(tmp_path)
@@ -388,12 +390,8 @@ def test_cli_detector_path_adds_dadcs_columns(tmp_path: Path, monkeypatch: pytes
 
         def detect(self, points: np.ndarray, *, trace: bool = False) -> types.SimpleNamespace:
             assert trace
-            det = types.SimpleNamespace(
-                boxes=boxes,
-                scores=torch.tensor([0.9, 0.8]),
-                labels=torch.tensor([1, 1]),
-                roi_index=torch.tensor([2, 0]),
-            )
+            zeros = torch.zeros(2, dtype=torch.int64)
+            det = Detections(boxes, torch.tensor([0.9, 0.8]), torch.tensor([1, 1]), zeros, torch.tensor([2, 0]))
             density = types.SimpleNamespace(
                 num_points=torch.tensor([5, 6, 7]),
                 distance=torch.tensor([10.0, 11.0, 12.0]),
@@ -401,14 +399,68 @@ def test_cli_detector_path_adds_dadcs_columns(tmp_path: Path, monkeypatch: pytes
             )
             return types.SimpleNamespace(detections=det, trace=types.SimpleNamespace(density=density))
 
-    monkeypatch.setattr(workbench.inspect, "resolve_model", lambda *a: (FakeModel(), None))
+    monkeypatch.setattr(workbench.fp, "resolve_model", lambda *a: (FakeModel(), None))
     out = tmp_path / "out"
     argv = ["--data", str(tmp_path / "data"), "--preset", "x", "--out", str(out), "--quiet", "--no-figures"]
     assert main([*argv, "--ids", "000000"]) == 0
     fps = pd.read_csv(out / "false_positives.csv").set_index("error_type")
     assert fps.loc["Bkg", "dadcs_num_points"] == 7 and fps.loc["Bkg", "dadcs_density_0"] == pytest.approx(0.3)
+    assert fps.loc["Bkg", "dadcs_distance"] == pytest.approx(12.0)
+    assert len(fps) == 1  # box(10.2, 0) is the TP of the car at (10, 0)
     assert fps.loc["Bkg", "possibly_unlabelled"]  # the points of frame 0 lie inside box(25, 15)
+    # the model's own LiDAR boxes reach the table (no KITTI round trip)
+    assert fps.loc["Bkg", ["x", "y", "z", "dx", "dy", "dz", "heading"]].to_numpy(float) == pytest.approx(
+        boxes[0].numpy(), abs=1e-6
+    )
     assert "predictions" not in {p.name for p in out.iterdir()}  # nothing but the outputs is written
+
+
+def test_from_detections_and_from_kitti_give_the_same_attribution() -> None:
+    """The model path (Detections, names from class_names) and the disk path (KITTI lines) agree on one frame."""
+    import torch
+
+    names = ("Car", "Pedestrian", "Cyclist")
+    label = {n: i + 1 for i, n in enumerate(names)}
+    det = Detections(
+        torch.tensor([d[0] for d in DETS], dtype=torch.float64),
+        torch.tensor([d[2] for d in DETS]),
+        torch.tensor([label[d[1]] for d in DETS]),
+        torch.zeros(len(DETS), dtype=torch.int64),
+        torch.arange(len(DETS)),
+    )
+    gt = lines(GT, GT_NAMES)
+    pts = each_type_frame().points
+    from_model = FrameDetections.from_kitti("f", gt, [], CALIB, pts)  # GT from label lines, as fp reads them
+    from_model = FrameDetections.from_detections("f", from_model.gt_boxes, from_model.gt_names, det, names, points=pts)
+    assert list(from_model.pred_names) == [d[1] for d in DETS] and from_model.dadcs_num_points is None
+    pred = lines([d[0] for d in DETS], [d[1] for d in DETS], np.array([d[2] for d in DETS]))
+    from_disk = FrameDetections.from_kitti("f", gt, pred, CALIB, pts)
+    a, b = attribute_frame(from_model), attribute_frame(from_disk)
+    assert statuses(a) == statuses(b) == ["TP", "Dupe", "Loc", "Cls", "Both", "Bkg"]
+    assert a.error_gt.tolist() == b.error_gt.tolist() and a.pred_points.tolist() == b.pred_points.tolist()
+    np.testing.assert_allclose(a.error_iou, b.error_iou, atol=1e-5)
+
+
+@pytest.mark.parametrize("iou", ["bev", "3d"])
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_tp_set_is_match_frames_per_class(seed: int, iou: str) -> None:
+    """The FP analysis's TPs are exactly the viewer matcher's (match_frame per class at MATCH_IOU): no drift."""
+    config = ErrorConfig(iou=iou)
+    for frame in random_frames(seed, n=4):
+        fe = attribute_frame(frame, config)
+        for c in config.classes:
+            pi = np.flatnonzero(fe.pred_names == c)
+            gi = np.flatnonzero(fe.gt_names == c)
+            m = match_frame(fe.gt_boxes[gi], fe.pred_boxes[pi], fe.pred_scores[pi], MATCH_IOU[c], kind=iou)
+            want = {(int(pi[p]), int(gi[g])) for p, g in enumerate(m.pred_gt) if g >= 0}
+            got = {(int(p), int(fe.error_gt[p])) for p in pi if fe.status[p] == 0}
+            assert got == want, (frame.frame_id, c)
+
+
+def test_error_config_thresholds_are_the_match_table() -> None:
+    config = ErrorConfig()
+    assert dict(config.match_iou) == MATCH_IOU and config.threshold("Van") == DEFAULT_MATCH_IOU
+    assert all(config.threshold(c) == match_threshold(c) for c in (*MATCH_IOU, "Tram"))
 
 
 def test_unlabelled_flag_on_a_simulated_frame(tmp_path: Path) -> None:

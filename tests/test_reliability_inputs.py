@@ -313,7 +313,7 @@ def kitti_obj(cls: str, x: float, score: float | None = None) -> io.KittiObject:
 def test_case_sensitive_class_rule_in_every_metric(monkeypatch: pytest.MonkeyPatch) -> None:
     """``car`` is not ``Car`` anywhere: before, evaluate scored it as Car while inspect and fp dropped it."""
     from workbench.analysis.breakdown import unknown_classes_note
-    from workbench.analysis.false_positives import STATUSES, FrameInput, attribute_frame
+    from workbench.analysis.false_positives import STATUSES, FrameDetections, attribute_frame
     from workbench.analysis.kitti_ap import evaluate_kitti
     from workbench.analysis.matching import EvalInputs, FrameRecord, ObjectTable, build_inputs
     from workbench.analysis.waymo_ap import evaluate_waymo
@@ -338,7 +338,7 @@ def test_case_sensitive_class_rule_in_every_metric(monkeypatch: pytest.MonkeyPat
     wres = evaluate_waymo(EvalInputs(("000000",), wgt, wpred), categories=("Car",))
     assert wres.get("Car", "LEVEL_1").num_gt == 1 and wres.unknown_classes["gt"] == {"car": 1}
     # TIDE-style: a 'car' ground truth is left out like DontCare, so the Car on it is background, not a Cls error
-    fe = attribute_frame(FrameInput("000000", boxes[1:], ["car"], boxes[1:], ["Car"], np.array([0.9])))
+    fe = attribute_frame(FrameDetections("000000", boxes[1:], ["car"], boxes[1:], ["Car"], np.array([0.9])))
     assert len(fe.gt_names) == 0 and fe.unknown_classes == {"gt": {"car": 1}, "pred": {}}
     assert [STATUSES[k] for k in fe.status] == ["Bkg"]
 

@@ -22,25 +22,33 @@ each type is computed per class and range bucket — definitions in :mod:`workbe
 
 ``--top K`` (default 20; 0 = all) limits the gallery, the report listing and the Rerun steps to the K highest-scoring
 false positives. Predictions come from ``--predictions`` (KITTI result files,
-:func:`workbench.evaluate.load_predictions`) or from running the detector here
-(:func:`workbench.evaluate.predict_split`, in memory, with the DADCS trace; default: the demo model). Everything is
-computed before anything is written, every output path is checked before any work, and the outputs (the recording
-included) are staged and moved into place together at the end (:func:`detector.cli.staged_output`): bad input, a
-full disk, Ctrl-C or SIGTERM give one line on stderr (exit status 2, 130 or 143) and no output; a folder the user
-already had keeps its other files. A run replaces the outputs of an earlier run in ``OUT_DIR``: ``delta_ap.png`` and
-``gallery/NNN_*.png`` files of an earlier run that this run does not write are removed.
+:func:`workbench.evaluate.load_predictions`, converted to LiDAR boxes once as they are read,
+:meth:`~workbench.analysis.false_positives.FrameDetections.from_kitti`) or from running the detector here (in memory,
+with the DADCS trace; default: the demo model): its :class:`detector.stages.Detections` feed the analysis directly
+(:meth:`~workbench.analysis.false_positives.FrameDetections.from_detections`), with no KITTI text in between.
+
+Everything is computed before anything is written, every output path is checked before any work, and the outputs (the
+recording included) are staged and moved into place together at the end (:func:`detector.cli.staged_output`): bad
+input, a full disk, Ctrl-C or SIGTERM give one line on stderr (exit status 2, 130 or 143) and no output; a folder the
+user already had keeps its other files. A run replaces the outputs of an earlier run in ``OUT_DIR``: ``delta_ap.png``
+and ``gallery/NNN_*.png`` files of an earlier run that this run does not write are removed.
 """
 
 from __future__ import annotations
 
 import functools
+import io
+import os
 import sys
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import pandas as pd
+import torch
 
+from detector.boxes import corners_bev
 from detector.cli import (
     ArgumentParser,
     UsageError,
@@ -52,14 +60,14 @@ from detector.cli import (
     staged_output,
 )
 from detector.data.fov import model_points
-from detector.data.io import KittiObject, LabelError, atomic_write
+from detector.data.io import Calibration, KittiObject, LabelError, atomic_write
 from detector.data.kitti import KittiDataset, KittiFrame, labels_to_lidar
-from workbench.analysis.breakdown import unknown_classes_note
+from workbench.analysis.breakdown import to_markdown, unknown_classes_note
 from workbench.analysis.false_positives import (
     ERROR_TYPES,
     ErrorConfig,
+    FrameDetections,
     FrameErrors,
-    FrameInput,
     attribute_frames,
     delta_ap,
     error_counts,
@@ -67,9 +75,11 @@ from workbench.analysis.false_positives import (
     miss_table,
     unknown_class_counts,
 )
+from workbench.evaluate import add_data_arguments, load_predictions, select_ids
+from workbench.inspect import DEMO_CHECKPOINT, resolve_model
+from workbench.rerun_log import STATUS_COLORS, boxes3d, log_static
 
 if TYPE_CHECKING:
-    import pandas as pd
     from matplotlib.figure import Figure
 
 __all__ = ["build_report", "main", "plot_delta_ap", "plot_fp_crop"]
@@ -82,8 +92,6 @@ _BOX_COLS = ["x", "y", "z", "dx", "dy", "dz", "heading"]
 
 
 def _parser() -> ArgumentParser:
-    from workbench.evaluate import add_data_arguments
-
     p = ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
     add_data_arguments(p)
     p.add_argument("--out", required=True, help="output folder")
@@ -106,61 +114,48 @@ def _parser() -> ArgumentParser:
 # ----------------------------------------------------------------------------------------------------------------------
 
 
-def _run_model(
-    args: Any, dataset: KittiDataset, ids: Sequence[str]
-) -> tuple[dict[str, list[KittiObject]], dict[str, dict[str, np.ndarray]]]:
-    """Run the detector in memory with its trace: KITTI lines per frame and the DADCS numbers of each line."""
-    from workbench.evaluate import detections_to_kitti, predict_split
-    from workbench.inspect import DEMO_CHECKPOINT, resolve_model
+def _labelled(dataset: KittiDataset, frame_id: str) -> tuple[KittiFrame, tuple[KittiObject, ...], Calibration]:
+    """A frame with its label lines and calibration (both needed: the GT are label lines in the camera frame)."""
+    frame = dataset.frame(frame_id)
+    if frame.objects is None:
+        raise LabelError(f"{dataset.label_dir / (frame_id + '.txt')}: frame {frame_id} has no label file")
+    if frame.calib is None:
+        raise LabelError(f"{dataset.calib_dir / (frame_id + '.txt')}: frame {frame_id} has no calibration file")
+    return frame, frame.objects, frame.calib
 
+
+def _load_model(args: Any) -> Any:
+    """The detector of ``--checkpoint`` / ``--preset`` / the demo model (a warning on stderr when it falls back)."""
     if args.checkpoint is None and args.preset is None and not DEMO_CHECKPOINT.is_file():
         raise UsageError("give --predictions, --checkpoint or --preset (there is no demo model in assets/models yet)")
     model, warning = resolve_model(args.checkpoint, args.preset, args.device, args.openpcdet_cfg, args.cfg_root)
     if warning:
         print(f"{PROG}: warning: {warning}", file=sys.stderr)
-    names = model.cfg.class_names
-    density: dict[str, dict[str, np.ndarray]] = {}
-
-    def predict(frame: KittiFrame) -> list[KittiObject]:
-        if frame.calib is None:
-            raise LabelError(f"frame {frame.frame_id}: no calibration file")
-        out = model.detect(model_points(frame.points, frame.calib, frame.files.points, model.cfg.data)[0], trace=True)
-        det = out.detections
-        if out.trace is not None:
-            d = out.trace.density
-            roi = det.roi_index.cpu()
-            cols = {
-                "dadcs_num_points": d.num_points.cpu()[roi].numpy(),
-                "dadcs_distance": d.distance.cpu()[roi].numpy(),
-            }
-            feat = d.density.cpu()[roi].numpy().reshape(len(roi), -1)
-            for j in range(feat.shape[1]):
-                cols[f"dadcs_density_{j}"] = feat[:, j]
-            density[frame.frame_id] = cols
-        labels = [names[int(k) - 1] for k in det.labels.tolist()]
-        return detections_to_kitti(det.boxes.cpu().numpy(), det.scores.cpu().numpy(), labels, frame.calib)
-
-    preds = predict_split(dataset, ids, predict, out_dir=None, progress=not args.quiet)
-    return preds, density
+    return model
 
 
-def _frame_inputs(
-    dataset: KittiDataset,
-    ids: Sequence[str],
-    preds: dict[str, list[KittiObject]],
-    density: dict[str, dict[str, np.ndarray]],
-) -> Iterator[FrameInput]:
+def _detected_frames(model: Any, dataset: KittiDataset, ids: Sequence[str]) -> Iterator[FrameDetections]:
+    """Run the detector in memory with its trace, one frame at a time: its detections (LiDAR boxes, scores, names)
+    and the DADCS numbers of each go straight into :class:`FrameDetections`; only the labels are read from disk."""
     for frame_id in ids:
-        frame = dataset.frame(frame_id)
-        if frame.objects is None:
-            raise LabelError(f"{dataset.label_dir / (frame_id + '.txt')}: frame {frame_id} has no label file")
-        if frame.calib is None:
-            raise LabelError(f"{dataset.calib_dir / (frame_id + '.txt')}: frame {frame_id} has no calibration file")
-        gt = labels_to_lidar(frame.objects, frame.calib, where=str(frame.files.label or frame_id))
-        det = labels_to_lidar(preds.get(frame_id, []), frame.calib, where=f"predictions of frame {frame_id}")
-        scores = np.array([o.score for o in det.objects], np.float64)
-        yield FrameInput(
-            frame_id, gt.boxes, gt.names, det.boxes, det.names, scores, frame.points, density.get(frame_id)
+        frame, objects, calib = _labelled(dataset, frame_id)
+        out = model.detect(model_points(frame.points, calib, frame.files.points, model.cfg.data)[0], trace=True)
+        gt = labels_to_lidar(objects, calib, where=str(frame.files.label or frame_id))
+        density = out.trace.density if out.trace is not None else None
+        yield FrameDetections.from_detections(
+            frame_id, gt.boxes, gt.names, out.detections, model.cfg.class_names, density=density, points=frame.points
+        )
+
+
+def _read_frames(
+    dataset: KittiDataset, ids: Sequence[str], preds: dict[str, list[KittiObject]]
+) -> Iterator[FrameDetections]:
+    """Labels and KITTI result lines of each frame, converted to LiDAR boxes as they are read."""
+    for frame_id in ids:
+        frame, objects, calib = _labelled(dataset, frame_id)
+        where = str(frame.files.label or frame_id)
+        yield FrameDetections.from_kitti(
+            frame_id, objects, preds.get(frame_id, []), calib, frame.points, gt_where=where
         )
 
 
@@ -174,8 +169,6 @@ def build_report(counts: pd.DataFrame, dap: pd.DataFrame, config: ErrorConfig, i
 
     Cells without GT and without detections are left out (their AP of 100 says nothing).
     """
-    from workbench.analysis.breakdown import to_markdown
-
     thr = ", ".join(f"{c} {config.threshold(c):g}" for c in config.classes)
     lines = [
         "# False-positive analysis",
@@ -214,7 +207,7 @@ def build_report(counts: pd.DataFrame, dap: pd.DataFrame, config: ErrorConfig, i
 
 def plot_delta_ap(dap: pd.DataFrame, classes: Sequence[str]) -> Figure:
     """Grouped bars: ΔAP (all ranges) per error type (Loc, Cls, Dupe, Bkg, Both, Miss), one bar per class."""
-    from matplotlib.figure import Figure
+    from matplotlib.figure import Figure  # optional heavy dependency: only runs that draw figures load matplotlib
 
     types = [*ERROR_TYPES, "Miss"]
     sel = dap[(dap["range"] == "all") & dap["error_type"].isin(types) & dap["category"].isin(list(classes))]
@@ -234,16 +227,12 @@ def plot_delta_ap(dap: pd.DataFrame, classes: Sequence[str]) -> Figure:
 
 
 def _bev_polygon(box: np.ndarray) -> np.ndarray:
-    import torch
-
-    from detector.boxes import corners_bev
-
     return corners_bev(torch.as_tensor(np.asarray(box, np.float64)).reshape(-1, 7)).numpy()
 
 
 def plot_fp_crop(row: pd.Series, points: np.ndarray, fe: FrameErrors, radius: float = 10.0) -> Figure:
     """BEV crop around one false positive: points, the FP box (red), GT (green), other detections (grey), caption."""
-    from matplotlib.figure import Figure
+    from matplotlib.figure import Figure  # optional heavy dependency: only runs that draw figures load matplotlib
 
     cx, cy = float(row["x"]), float(row["y"])
     fig = Figure(figsize=(4.2, 4.4), layout="constrained")
@@ -281,8 +270,6 @@ def _caption(row: pd.Series) -> str:
 
 
 def _figure_png(fig: Figure) -> bytes:
-    import io
-
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110)
     return buf.getvalue()
@@ -302,9 +289,7 @@ def _log_rerun(
     recording_id: str | None = None,
 ) -> None:
     """One ``fp`` step per listed row, written to ``path`` (a staged file: the caller moves it into place)."""
-    import rerun as rr
-
-    from workbench.rerun_log import STATUS_COLORS, boxes3d, log_static
+    import rerun as rr  # optional heavy dependency: only --rerun-save loads the Rerun SDK
 
     rec = rr.RecordingStream("pop_rcnn_workbench", recording_id=recording_id or f"fp-{path.stem}")
     rec.save(str(path))
@@ -330,8 +315,6 @@ def _log_rerun(
 
 def _check_rerun_save(rrd: Path, out: Path) -> None:
     """``--rerun-save``: a file in a folder that exists (or in ``--out``), not one of the other outputs."""
-    import os
-
     check_output_file(rrd, "--rerun-save", inside=out)
     try:
         rel = Path(os.path.abspath(rrd)).relative_to(os.path.abspath(out))
@@ -364,8 +347,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.predictions is None:
             check_device(args.device)
         dataset = KittiDataset(args.data, args.split)
-        from workbench.evaluate import select_ids
-
         ids = select_ids(args, dataset)
         config = ErrorConfig(
             iou=args.iou,
@@ -374,18 +355,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             unlabelled_min_score=args.unlabelled_score,
             unlabelled_min_points=args.unlabelled_points,
         )
-        density: dict[str, dict[str, np.ndarray]] = {}
         if args.predictions is not None:
-            from workbench.evaluate import load_predictions
-
             preds, missing, _ = load_predictions(args.predictions, ids)
             source = f"`{args.predictions}`" + (f" ({len(missing)} frames without a file)" if missing else "")
+            inputs = _read_frames(dataset, ids, preds)
         else:
-            preds, density = _run_model(args, dataset, ids)
             source = f"detector run here ({args.checkpoint or args.preset or 'demo model'})"
-        frames = attribute_frames(
-            _frame_inputs(dataset, ids, preds, density), config, progress=not args.quiet, total=len(ids)
-        )
+            inputs = _detected_frames(_load_model(args), dataset, ids)
+        frames = attribute_frames(inputs, config, progress=not args.quiet, total=len(ids))
         fps = false_positive_table(frames, config)
         misses = miss_table(frames)
         dap = delta_ap(frames, config)
@@ -394,8 +371,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         info["unknown_classes"] = unknown_classes_note(unknown_class_counts(frames))
         errors_md = build_report(counts, dap, config, info)
         listed = fps if args.top == 0 else fps.head(args.top)
-        from workbench.analysis.breakdown import to_markdown
-
         show = listed[
             [
                 "frame",

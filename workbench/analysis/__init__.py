@@ -4,8 +4,9 @@
 module                        content
 ============================  ==============================================================================
 ``matching``                  columnar inputs (:class:`ObjectTable`, :class:`EvalInputs`, :func:`build_inputs`),
-                              within-frame pairs and exact IoU, the vectorised greedy matcher, Hungarian,
-                              one-frame TP/FP/FN status (:func:`match_frame`)
+                              within-frame pairs and exact IoU, the one class -> IoU table (``MATCH_IOU``) and the
+                              one greedy matcher for TP/FP/FN status (:func:`match_frame`; viewers and ``fp``)
+``metric_matchers``           the official metrics' matchers: KITTI's vectorised greedy matcher, Hungarian (Waymo)
 ``kitti_ap``                  official KITTI AP: R40/R11, 2D/BEV/3D, AOS, Easy/Moderate/Hard (§1)
 ``waymo_ap``                  Waymo-style AP/APH by LEVEL_1/2, type and range (§2)
 ``breakdown``                 the tidy results table, ``metrics.csv``, recall vs points, the paper layouts

@@ -3,11 +3,13 @@
 Definitions follow TIDE (`../shared/reference/EVALUATION.md` §3.1), adapted to LiDAR boxes as issue 7 asks (§3.2 lists
 the partial 3D adaptations that exist; none has a ΔAP oracle):
 
-* **Matching** (per frame, :func:`attribute_frame`): detections sorted by score (descending, stable); each takes the
-  same-class, still-unused ground truth it overlaps most and is a **TP** when that IoU reaches the match threshold of
-  its class (:attr:`ErrorConfig.match_iou`, 0.7 / 0.5 / 0.5 for Car / Pedestrian / Cyclist). IoU is BEV or 3D
-  (:attr:`ErrorConfig.iou`), from :func:`detector.boxes.iou_bev` / :func:`detector.boxes.iou_3d`, one (K, M) matrix per
-  frame.
+* **Matching** (per frame, :func:`attribute_frame`): per class, :func:`workbench.analysis.matching.match_frame` — the
+  one status matcher, the same the viewers colour TP/FP/FN with: detections sorted by score (descending, stable);
+  each takes the same-class, still-unused ground truth it overlaps most and is a **TP** when that IoU reaches the
+  match threshold of its class (:attr:`ErrorConfig.match_iou`, by default
+  :data:`workbench.analysis.matching.MATCH_IOU`: 0.7 / 0.5 / 0.5 for Car / Pedestrian / Cyclist). IoU is BEV or 3D
+  (:attr:`ErrorConfig.iou`), one exact (K, M) matrix per frame (:func:`workbench.analysis.matching.overlap_matrix`)
+  that serves the matching and the error tests alike.
 * Every other detection gets the first type that applies (TIDE's order): **Loc** — max same-class IoU (used or unused
   GT) in ``[background_iou, match)``; **Cls** — max IoU with a GT of another class ``>=`` that GT class's match
   threshold; **Dupe** — max IoU with an already matched same-class GT ``>=`` the match threshold; **Bkg** — IoU
@@ -30,6 +32,10 @@ the partial 3D adaptations that exist; none has a ΔAP oracle):
   distance): a GT by its own centre; a detection by the centre of the GT its status refers to (TP, Loc, Cls, Dupe),
   otherwise by its own centre — so a fixed error stays in its GT's bucket.
 
+Input is one :class:`FrameDetections` per frame: LiDAR boxes, names and scores, built from the model's
+:class:`detector.stages.Detections` (:meth:`FrameDetections.from_detections`, with the DADCS numbers of each box) or,
+at the disk boundary, from KITTI label / result lines (:meth:`FrameDetections.from_kitti`).
+
 The false-positive table (:func:`false_positive_table`) has one row per non-TP detection; a **possibly unlabelled
 object** is a Bkg false positive with ``score >= unlabelled_min_score`` and ``>= unlabelled_min_points`` LiDAR points
 inside its box (defaults 0.5 and 20; :class:`ErrorConfig`): a confident detection on real returns where no label is.
@@ -38,19 +44,21 @@ inside its box (defaults 0.5 and 20; :class:`ErrorConfig`): a confident detectio
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from types import MappingProxyType
-from typing import TYPE_CHECKING, Literal
+from typing import Literal
 
 import numpy as np
+import pandas as pd
 import torch
+from tqdm.auto import tqdm
 
-from detector.boxes import count_points_in_boxes, iou_3d, iou_bev
-from detector.data.io import KITTI_LABEL_CLASSES, unknown_classes, warn_unknown_classes
+from detector.boxes import count_points_in_boxes
+from detector.data.io import KITTI_LABEL_CLASSES, Calibration, KittiObject, unknown_classes, warn_unknown_classes
+from detector.data.kitti import labels_to_lidar
+from detector.stages import DensityScores, Detections
+from workbench.analysis.matching import DEFAULT_MATCH_IOU, MATCH_IOU, match_frame, overlap_matrix
 from workbench.analysis.waymo_ap import mean_average_precision, range_bucket
-
-if TYPE_CHECKING:
-    import pandas as pd
 
 __all__ = [
     "ERROR_TYPES",
@@ -59,8 +67,8 @@ __all__ = [
     "RANGES",
     "STATUSES",
     "ErrorConfig",
+    "FrameDetections",
     "FrameErrors",
-    "FrameInput",
     "attribute_frame",
     "attribute_frames",
     "average_precision",
@@ -86,11 +94,10 @@ class ErrorConfig:
 
     classes: tuple[str, ...] = ("Car", "Pedestrian", "Cyclist")
     """Evaluated classes: detections of other classes are dropped, GT of other classes only feed the Cls / Bkg tests."""
-    match_iou: Mapping[str, float] = field(
-        default_factory=lambda: MappingProxyType({"Car": 0.7, "Pedestrian": 0.5, "Cyclist": 0.5})
-    )
-    """Match (TIDE ``pos_threshold``) per class; classes not listed use :attr:`default_match_iou`."""
-    default_match_iou: float = 0.5
+    match_iou: Mapping[str, float] = field(default_factory=lambda: MappingProxyType(dict(MATCH_IOU)))
+    """Match (TIDE ``pos_threshold``) per class, by default the project's one table
+    (:data:`workbench.analysis.matching.MATCH_IOU`); classes not listed use :attr:`default_match_iou`."""
+    default_match_iou: float = DEFAULT_MATCH_IOU
     background_iou: float = 0.1
     """TIDE ``background_threshold``."""
     iou: Literal["bev", "3d"] = "3d"
@@ -114,8 +121,13 @@ class ErrorConfig:
 
 
 @dataclass(frozen=True, eq=False)
-class FrameInput:
-    """One frame's boxes in the LiDAR frame (gravity centre, ``x, y, z, dx, dy, dz, heading``)."""
+class FrameDetections:
+    """One frame's ground truth and detections in the LiDAR frame (gravity centre, ``x, y, z, dx, dy, dz, heading``):
+    the input of :func:`attribute_frame`.
+
+    Build it from the model's output with :meth:`from_detections`, or from KITTI label / result lines (a
+    ``--predictions`` folder) with :meth:`from_kitti`.
+    """
 
     frame_id: str
     gt_boxes: np.ndarray
@@ -127,8 +139,72 @@ class FrameInput:
     pred_scores: np.ndarray
     points: np.ndarray | None = None
     """(N, 3+) LiDAR points (for the point counts; None leaves them at -1)."""
-    density: Mapping[str, np.ndarray] | None = None
-    """Optional per-detection DADCS columns (e.g. ``dadcs_num_points``, ``dadcs_distance``, ``dadcs_density``)."""
+    dadcs_num_points: np.ndarray | None = None
+    """(K,) points inside each detection's refined box as DADCS counted them (paper eq. 8), or None."""
+    dadcs_distance: np.ndarray | None = None
+    """(K,) distance (m) of each detection's centre as DADCS used it, or None."""
+    dadcs_density: np.ndarray | None = None
+    """(K, k) density feature DADCS fed to the classifier (k = 0 with density scoring off), or None."""
+
+    @classmethod
+    def from_detections(
+        cls,
+        frame_id: str,
+        gt_boxes: np.ndarray,
+        gt_names: Sequence[str],
+        detections: Detections,
+        class_names: Sequence[str],
+        *,
+        density: DensityScores | None = None,
+        points: np.ndarray | None = None,
+    ) -> FrameDetections:
+        """One frame of the model's output (``detections`` of a single frame, names from ``class_names``).
+
+        With ``density`` (the trace's :class:`detector.stages.DensityScores`), each detection carries the DADCS
+        numbers of the RoI it was refined from (``detections.roi_index``).
+        """
+        extra: dict[str, np.ndarray] = {}
+        if density is not None:
+            roi = detections.roi_index.cpu()
+            extra = {
+                "dadcs_num_points": density.num_points.cpu()[roi].numpy(),
+                "dadcs_distance": density.distance.cpu()[roi].numpy(),
+                "dadcs_density": density.density.detach().cpu()[roi].numpy(),
+            }
+        return cls(
+            frame_id,
+            np.asarray(gt_boxes).reshape(-1, 7),
+            list(gt_names),
+            detections.boxes.detach().cpu().numpy().reshape(-1, 7),
+            detections.names(class_names),
+            detections.scores.detach().cpu().numpy().astype(np.float64),
+            points,
+            **extra,
+        )
+
+    @classmethod
+    def from_kitti(
+        cls,
+        frame_id: str,
+        gt: Sequence[KittiObject],
+        pred: Sequence[KittiObject],
+        calib: Calibration,
+        points: np.ndarray | None = None,
+        *,
+        gt_where: str | None = None,
+    ) -> FrameDetections:
+        """One frame from KITTI label lines and result lines (each with a score), converted to LiDAR boxes once,
+        here (:func:`detector.data.kitti.labels_to_lidar`; DontCare lines are dropped). ``gt_where`` names the label
+        file in warnings."""
+        g = labels_to_lidar(list(gt), calib, where=gt_where or f"labels of frame {frame_id}")
+        d = labels_to_lidar(list(pred), calib, where=f"predictions of frame {frame_id}")
+        scores = np.array([o.score for o in d.objects], np.float64)
+        return cls(frame_id, g.boxes, g.names, d.boxes, d.names, scores, points)
+
+
+#: Kept for ``workbench/viser_app.py`` (refactored on another branch) until it uses :class:`FrameDetections`; not the
+#: viewer's ``workbench.inspect.FrameInput`` (files of a frame). Remove once no caller uses it.
+FrameInput = FrameDetections
 
 
 @dataclass(frozen=True, eq=False)
@@ -156,7 +232,12 @@ class FrameErrors:
     """(K,) IoU with :attr:`error_gt` (0 without GT)."""
     pred_distance: np.ndarray
     pred_points: np.ndarray
-    density: Mapping[str, np.ndarray] = field(default_factory=dict)
+    dadcs_num_points: np.ndarray | None = None
+    """(K,) as :attr:`FrameDetections.dadcs_num_points`, rows of the kept detections (None without DADCS numbers)."""
+    dadcs_distance: np.ndarray | None = None
+    """(K,) as :attr:`FrameDetections.dadcs_distance`."""
+    dadcs_density: np.ndarray | None = None
+    """(K, k) as :attr:`FrameDetections.dadcs_density`."""
     points: np.ndarray | None = None
     unknown_classes: Mapping[str, Mapping[str, int]] = field(default_factory=dict)
     """``{"gt": {name: count}, "pred": {name: count}}``: lines of a class neither KITTI
@@ -167,12 +248,20 @@ class FrameErrors:
         """(M,) bool: Miss ground truth."""
         return self.gt_status == -1
 
-
-def _iou_matrix(a: np.ndarray, b: np.ndarray, kind: str) -> np.ndarray:
-    if len(a) == 0 or len(b) == 0:
-        return np.zeros((len(a), len(b)))
-    fn = iou_3d if kind == "3d" else iou_bev
-    return fn(torch.from_numpy(np.asarray(a, np.float64)), torch.from_numpy(np.asarray(b, np.float64))).numpy()
+    def dadcs_columns(self) -> dict[str, np.ndarray]:
+        """The DADCS numbers as table columns: ``dadcs_num_points``, ``dadcs_distance``, ``dadcs_density_<j>`` (one
+        per density feature); empty without DADCS numbers."""
+        cols: dict[str, np.ndarray] = {}
+        if self.dadcs_num_points is not None:
+            cols["dadcs_num_points"] = np.asarray(self.dadcs_num_points)
+        if self.dadcs_distance is not None:
+            cols["dadcs_distance"] = np.asarray(self.dadcs_distance)
+        if self.dadcs_density is not None:
+            feat = np.asarray(self.dadcs_density)
+            feat = feat[:, None] if feat.ndim == 1 else feat
+            for j in range(feat.shape[1]):
+                cols[f"dadcs_density_{j}"] = feat[:, j]
+        return cols
 
 
 def _points_in(points: np.ndarray | None, boxes: np.ndarray) -> np.ndarray:
@@ -197,11 +286,12 @@ def _points_in(points: np.ndarray | None, boxes: np.ndarray) -> np.ndarray:
     return out
 
 
-def attribute_frame(frame: FrameInput, config: ErrorConfig = ErrorConfig()) -> FrameErrors:
+def attribute_frame(frame: FrameDetections, config: ErrorConfig = ErrorConfig()) -> FrameErrors:
     """Classify every detection of one frame as TP / Loc / Cls / Dupe / Bkg / Both and every GT as matched / Miss.
 
-    Rules in the module docstring (EVALUATION.md §3.1 adapted). One IoU matrix, vectorised tests; only the greedy
-    matching walks the detections (in score order).
+    Rules in the module docstring (EVALUATION.md §3.1 adapted). One IoU matrix; the TPs come from
+    :func:`workbench.analysis.matching.match_frame` per class (the viewers' matcher), the error types from vectorised
+    tests on the same matrix.
     """
     gt_boxes = np.asarray(frame.gt_boxes, np.float64).reshape(-1, 7)
     gt_names = np.asarray(list(frame.gt_names), dtype=object)
@@ -217,26 +307,31 @@ def attribute_frame(frame: FrameInput, config: ErrorConfig = ErrorConfig()) -> F
     pred_scores = np.asarray(frame.pred_scores, np.float64).reshape(-1)[keep]
     if len(gt_boxes) != len(gt_names) or len(pred_boxes) != len(pred_names) or len(pred_boxes) != len(pred_scores):
         raise ValueError(f"frame {frame.frame_id}: boxes, names and scores differ in length")
-    density = {k: np.asarray(v)[keep] for k, v in (frame.density or {}).items()}
+    dadcs = {
+        key: None if (v := getattr(frame, key)) is None else np.asarray(v)[keep]
+        for key in ("dadcs_num_points", "dadcs_distance", "dadcs_density")
+    }
     k, m = len(pred_boxes), len(gt_boxes)
 
-    iou = _iou_matrix(pred_boxes, gt_boxes, config.iou)
+    iou = overlap_matrix(pred_boxes, gt_boxes, config.iou)
     same = pred_names[:, None] == gt_names[None, :] if k and m else np.zeros((k, m), bool)
     fg = np.array([config.threshold(n) for n in pred_names], np.float64)
     gt_fg = np.array([config.threshold(n) for n in gt_names], np.float64)
     same_iou = np.where(same, iou, -1.0)
 
-    # Greedy, score-ordered matching within the class (TIDE ``_run``).
+    # TPs: the one status matcher, per class, on this frame's IoU matrix.
     gt_match = np.full(m, -1, np.int64)
     status = np.full(k, -1, np.int64)
     error_gt = np.full(k, -1, np.int64)
-    order = np.argsort(-pred_scores, kind="stable")
-    if m:
-        for p in order:
-            row = np.where(gt_match < 0, same_iou[p], -1.0)
-            g = int(np.argmax(row))
-            if row[g] >= fg[p] and row[g] > 0:
-                status[p], error_gt[p], gt_match[g] = _TP, g, p
+    for c in dict.fromkeys(pred_names.tolist()):
+        pi, gi = np.flatnonzero(pred_names == c), np.flatnonzero(gt_names == c)
+        ov = iou[np.ix_(pi, gi)]
+        fm = match_frame(
+            gt_boxes[gi], pred_boxes[pi], pred_scores[pi], config.threshold(c), kind=config.iou, overlaps=ov
+        )
+        hit = fm.pred_gt >= 0
+        status[pi[hit]], error_gt[pi[hit]] = _TP, gi[fm.pred_gt[hit]]
+        gt_match[gi[fm.pred_gt[hit]]] = pi[hit]
 
     # Error types of the rest, first applicable (Loc, Cls, Dupe, Bkg, Both).
     if m:
@@ -293,26 +388,23 @@ def attribute_frame(frame: FrameInput, config: ErrorConfig = ErrorConfig()) -> F
         error_iou=np.asarray(error_iou, np.float64),
         pred_distance=np.asarray(pred_dist, np.float64),
         pred_points=_points_in(frame.points, pred_boxes),
-        density=density,
+        **dadcs,
         points=frame.points,
         unknown_classes=unknown,
     )
 
 
 def attribute_frames(
-    frames: Iterable[FrameInput],
+    frames: Iterable[FrameDetections],
     config: ErrorConfig = ErrorConfig(),
     *,
     progress: bool = False,
     total: int | None = None,
 ) -> list[FrameErrors]:
     """:func:`attribute_frame` over many frames (tqdm bar when ``progress``). Points are not kept past the counts."""
-    from tqdm.auto import tqdm
-
     out = []
     for f in tqdm(frames, desc="attribute", total=total, disable=None if progress else True, unit="frame"):
-        fe = attribute_frame(f, config)
-        out.append(FrameErrors(**{**fe.__dict__, "points": None}))
+        out.append(replace(attribute_frame(f, config), points=None))
     totals = unknown_class_counts(out)
     for key, what in (("gt", "ground truth"), ("pred", "detections")):
         warn_unknown_classes(totals[key], f"{what} of {len(out)} frames")
@@ -441,8 +533,6 @@ def delta_ap(frames: Sequence[FrameErrors], config: ErrorConfig = ErrorConfig())
     (detections of that type in the cell — a Cls error counts for its predicted class and its GT's class, since the
     fix moves it — or Miss GT; ``All``: every non-TP detection plus the Miss GT).
     """
-    import pandas as pd
-
     flat = _flatten(frames, config)
     fixes = {t: ({*ERROR_TYPES, "Miss"} if t == "All" else {t}) for t in FIX_TYPES}
     variants = {"": _fixed(flat, set())} | {t: _fixed(flat, f) for t, f in fixes.items()}
@@ -522,9 +612,9 @@ def false_positive_table(frames: Sequence[FrameErrors], config: ErrorConfig = Er
     classes), ``best_iou`` / ``gt_index`` / ``gt_category`` the GT its error type refers to (see
     :attr:`FrameErrors.error_gt`; -1 / empty without GT), ``distance`` the box centre's range (m), ``num_points`` the
     LiDAR points inside the box (-1 without points), ``possibly_unlabelled`` the rule of :class:`ErrorConfig`, the box
-    in LiDAR coordinates; plus every DADCS column the frames carry (NaN where a frame has none).
+    in LiDAR coordinates; plus the DADCS columns the frames carry (:meth:`FrameErrors.dadcs_columns`; NaN where a
+    frame has none).
     """
-    import pandas as pd
 
     parts = []
     for f in frames:
@@ -551,9 +641,8 @@ def false_positive_table(frames: Sequence[FrameErrors], config: ErrorConfig = Er
         }
         for j, name in enumerate(("x", "y", "z", "dx", "dy", "dz", "heading")):
             cols[name] = f.pred_boxes[fp, j]
-        for key, values in f.density.items():
-            v = np.asarray(values, np.float64)
-            cols[key] = v[fp] if v.ndim == 1 else [tuple(x) for x in v[fp]]
+        for key, values in f.dadcs_columns().items():
+            cols[key] = np.asarray(values, np.float64)[fp]
         parts.append(pd.DataFrame(cols))
     if not parts:
         return pd.DataFrame({c: pd.Series(dtype=object) for c in FP_COLUMNS})
@@ -563,8 +652,6 @@ def false_positive_table(frames: Sequence[FrameErrors], config: ErrorConfig = Er
 
 def miss_table(frames: Sequence[FrameErrors]) -> pd.DataFrame:
     """One row per Miss: ``frame``, ``gt_index``, ``category``, ``distance``, ``num_points``."""
-    import pandas as pd
-
     rows = [
         (f.frame_id, int(i), str(f.gt_names[i]), float(f.gt_distance[i]), int(f.gt_points[i]))
         for f in frames
@@ -575,8 +662,6 @@ def miss_table(frames: Sequence[FrameErrors]) -> pd.DataFrame:
 
 def error_counts(frames: Sequence[FrameErrors], config: ErrorConfig = ErrorConfig()) -> pd.DataFrame:
     """Counts per class × status: ``category``, then one column per :data:`STATUSES` entry and ``Miss``."""
-    import pandas as pd
-
     rows = []
     for c in config.classes:
         row: dict[str, object] = {"category": c}

@@ -22,8 +22,8 @@ in `../shared/reference/EVALUATION.md` §1), step by step:
   R11 = mean of ``precision[0::4]``; R40 = mean of ``precision[1:41]`` (index, not recall level: with fewer than 41
   valid ground truths a perfect detector scores (n - 1) / 40, §1.5).
 
-The loops of the original are replaced by :func:`workbench.analysis.matching.sequential_match`, which visits every
-frame and every threshold at once and only serialises ground truths that compete for the same detection. The
+The loops of the original are replaced by :func:`workbench.analysis.metric_matchers.sequential_match`, which visits
+every frame and every threshold at once and only serialises ground truths that compete for the same detection. The
 overlaps are exact (float64 polygon clipping in :mod:`detector.boxes`) and computed in the camera frame as the
 official tool does (:func:`workbench.analysis.matching.kitti_camera_boxes`); the identical-box defect of its float32
 GPU kernel (§1.7) is not reproduced, so ground truth used as predictions scores exactly what the table of §1.5 says.
@@ -43,8 +43,8 @@ from workbench.analysis.matching import (
     image_overlaps,
     kitti_camera_boxes,
     pair_overlaps,
-    sequential_match,
 )
+from workbench.analysis.metric_matchers import sequential_match
 
 __all__ = [
     "ALL_CLASSES",

@@ -1,4 +1,4 @@
-"""Evaluation inputs and the matching machinery shared by the KITTI and Waymo-style metrics.
+"""Evaluation inputs, exact overlaps, and the one greedy matcher for per-frame TP/FP/FN status.
 
 Everything here is columnar and vectorised over *all* frames at once:
 
@@ -10,15 +10,17 @@ Everything here is columnar and vectorised over *all* frames at once:
   ground-truth box (:func:`detector.boxes.count_points_in_boxes`) for the Waymo LEVEL rule.
 * :func:`frame_pairs` enumerates every (gt, prediction) pair that shares a frame; :func:`pair_overlaps` computes their
   rotated BEV or 3D IoU with the project's exact IoU (:func:`detector.boxes.iou_bev` / :func:`detector.boxes.iou_3d`,
-  ``aligned=True``) after a cheap circumscribed-circle rejection, so one batched call covers the split.
-* :func:`sequential_match` is the greedy matcher of the official KITTI evaluation (`../shared/reference/EVALUATION.md`
-  §1.4) vectorised over frames and score thresholds: ground truths are visited in file order and each takes its most
-  preferred candidate that is still free (and above the threshold). Only ground truths that compete for the same
-  prediction depend on each other; they are found as connected components of the candidate graph and visited one
-  rank at a time, all other ground truths in one step.
-* :func:`max_weight_matching` is the exact assignment (Hungarian) used by the Waymo matcher (EVALUATION.md §2.3) on the
-  small components where several ground truths compete.
-* :func:`match_frame` gives TP/FP/FN status of one frame's boxes at an IoU threshold (for scenes and inspection).
+  ``aligned=True``) after a cheap circumscribed-circle rejection, so one batched call covers the split;
+  :func:`overlap_matrix` is the same IoU as a dense (K, M) matrix of one frame.
+* :data:`MATCH_IOU` is the one class -> IoU threshold table, and :func:`match_frame` the one greedy matcher for the
+  TP/FP/FN status of one frame's boxes: the viewers (``inspect``, ``serve``) and the false-positive analysis
+  (:func:`workbench.analysis.false_positives.attribute_frame`) both decide TP through it, so their TPs cannot drift
+  apart.
+
+The metrics keep the matchers of the official tools (:mod:`workbench.analysis.metric_matchers`): KITTI's greedy
+matcher in ground-truth order (:func:`~workbench.analysis.metric_matchers.sequential_match`, EVALUATION.md §1.4) and
+Waymo's exact assignment (:func:`~workbench.analysis.metric_matchers.max_weight_matching`, §2.3). They answer a
+different question (the official AP) and are not replaced by :func:`match_frame`.
 
 KITTI IoU is computed in the **camera frame**, exactly as the official tool defines it (EVALUATION.md §1.7): the BEV
 box lies in the camera x-z plane with heading ``-rotation_y`` and the vertical extent is ``[y - h, y]`` (``y`` is the
@@ -29,7 +31,6 @@ identical-box defect (IoU(b, b) << 1) is not reproduced.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, fields, replace
 from functools import cached_property
@@ -37,26 +38,27 @@ from typing import Literal
 
 import numpy as np
 import torch
+from tqdm.auto import tqdm
 
 from detector.boxes import count_points_in_boxes, iou_3d, iou_bev
 from detector.data.io import KITTI_LABEL_CLASSES, Calibration, KittiObject, unknown_classes, warn_unknown_classes
 from detector.data.kitti import labels_to_lidar
 
 __all__ = [
+    "DEFAULT_MATCH_IOU",
     "MATCH_IOU",
     "EvalInputs",
     "FrameMatch",
     "FrameRecord",
     "ObjectTable",
     "build_inputs",
-    "connected_components",
     "frame_pairs",
     "image_overlaps",
     "kitti_camera_boxes",
     "match_frame",
-    "max_weight_matching",
+    "match_threshold",
+    "overlap_matrix",
     "pair_overlaps",
-    "sequential_match",
 ]
 
 _NO_SCORE = np.nan
@@ -64,7 +66,15 @@ _NO_SCORE = np.nan
 MATCH_IOU: dict[str, float] = {"Car": 0.7, "Pedestrian": 0.5, "Cyclist": 0.5}
 """The one class -> IoU threshold table (KITTI's strict overlaps, Waymo's LEVEL thresholds): a box is a true positive
 of its class at this IoU. Every view (``inspect``, ``serve``), ``evaluate``, ``fp`` and the model card use it; a class
-not listed matches at 0.5."""
+not listed matches at :data:`DEFAULT_MATCH_IOU` (:func:`match_threshold`)."""
+DEFAULT_MATCH_IOU: float = 0.5
+"""Match threshold of a class :data:`MATCH_IOU` does not list."""
+
+
+def match_threshold(name: str) -> float:
+    """The IoU at which a box of class ``name`` is a true positive: :data:`MATCH_IOU`, else
+    :data:`DEFAULT_MATCH_IOU`."""
+    return float(MATCH_IOU.get(name, DEFAULT_MATCH_IOU))
 
 
 def _f64(values: Iterable[float], n: int, width: int | None = None) -> np.ndarray:
@@ -275,8 +285,6 @@ def build_inputs(frames: Iterable[FrameRecord], *, progress: bool = False, total
     (:func:`detector.data.io.warn_unknown_classes`) and counted in :attr:`EvalInputs.unknown_classes`; the metrics
     ignore them like DontCare.
     """
-    from tqdm.auto import tqdm
-
     ids: list[str] = []
     gts: list[tuple[KittiObject, ...]] = []
     preds: list[tuple[KittiObject, ...]] = []
@@ -436,165 +444,22 @@ def image_overlaps(
 
 
 # ----------------------------------------------------------------------------------------------------------------------
-# Components and the greedy matcher
+# One frame: the status matcher
 # ----------------------------------------------------------------------------------------------------------------------
 
 
-def connected_components(pair_gt: np.ndarray, pair_pred: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Connected components of the bipartite candidate graph given by its edges.
+def overlap_matrix(boxes_a: np.ndarray, boxes_b: np.ndarray, kind: Literal["bev", "3d"] = "3d") -> np.ndarray:
+    """Exact rotated IoU of every box of ``boxes_a`` with every box of ``boxes_b`` (:func:`pair_overlaps`).
 
-    Returns:
-        ``(gts, comp, gt_of_pair)``: the distinct ground truths (sorted), the component label of each (the smallest
-        position in ``gts`` of its component) and, per pair, the position of its ground truth in ``gts``.
+    Shape:
+        boxes_a (A, 7), boxes_b (B, 7) LiDAR boxes -> (A, B) float64.
     """
-    gts, gt_of_pair = np.unique(pair_gt, return_inverse=True)
-    comp = np.arange(len(gts), dtype=np.int64)
-    if len(gts) == 0:
-        return gts, comp, gt_of_pair
-    preds, pred_of_pair = np.unique(pair_pred, return_inverse=True)
-    if len(preds) == len(pair_pred):  # no prediction is shared: every ground truth is its own component
-        return gts, comp, gt_of_pair
-    big = np.iinfo(np.int64).max
-    while True:
-        low_p = np.full(len(preds), big, np.int64)
-        np.minimum.at(low_p, pred_of_pair, comp[gt_of_pair])
-        new = comp.copy()
-        np.minimum.at(new, gt_of_pair, low_p[pred_of_pair])
-        new = new[new]  # pointer jumping: labels point at labels that may themselves have moved
-        if np.array_equal(new, comp):
-            return gts, comp, gt_of_pair
-        comp = new
-
-
-def sequential_match(
-    pair_gt: np.ndarray,
-    pair_pred: np.ndarray,
-    available: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Greedy matching in ground-truth order, for every threshold column at once.
-
-    Ground truths are visited by increasing index; each takes the first candidate, in the given pair order, that is
-    available in that column and not taken by an earlier ground truth in the same column. This is the loop of the
-    official ``compute_statistics_jit`` (EVALUATION.md §1.4) once the candidates of each ground truth are sorted by
-    its preference (highest score in the threshold pass; highest overlap, valid before ignored, in the PR pass).
-
-    Args:
-        pair_gt: (P,) ground-truth index of each candidate pair, non-decreasing.
-        pair_pred: (P,) prediction index of each pair; within a ground truth, pairs are in preference order.
-        available: (P, T) bool, whether the pair's prediction may be used in column ``t`` (e.g. its score reaches
-            the threshold); None means always (T = 1).
-
-    Returns:
-        ``(gts, chosen)``: the distinct ground truths with candidates (sorted) and, per ground truth and column, the
-        index of the chosen pair, or -1.
-    """
-    pair_gt = np.asarray(pair_gt, np.int64)
-    pair_pred = np.asarray(pair_pred, np.int64)
-    n_pairs = len(pair_gt)
-    if available is None:
-        available = np.ones((n_pairs, 1), bool)
-    n_cols = available.shape[1]
-    gts, comp, gt_of_pair = connected_components(pair_gt, pair_pred)
-    chosen = np.full((len(gts), n_cols), -1, np.int64)
-    if n_pairs == 0:
-        return gts, chosen
-    # Rank of each ground truth inside its component (components hold ground truths of one frame, in index order).
-    order = np.lexsort((np.arange(len(gts)), comp))
-    comp_sorted = comp[order]
-    first_of_comp = np.r_[0, np.flatnonzero(np.diff(comp_sorted)) + 1]
-    rank_sorted = np.arange(len(gts)) - np.repeat(first_of_comp, np.diff(np.r_[first_of_comp, len(gts)]))
-    rank = np.empty(len(gts), np.int64)
-    rank[order] = rank_sorted
-    preds, pred_local = np.unique(pair_pred, return_inverse=True)
-    taken = np.zeros((len(preds), n_cols), bool)
-    pair_rank = rank[gt_of_pair]
-    by_rank = np.argsort(pair_rank, kind="stable")  # keeps (gt, preference) order inside each rank
-    rank_bounds = np.searchsorted(pair_rank[by_rank], np.arange(int(rank.max()) + 2))
-    big = np.iinfo(np.int64).max
-    for k in range(int(rank.max()) + 1):
-        sel = by_rank[rank_bounds[k] : rank_bounds[k + 1]]
-        if len(sel) == 0:
-            continue
-        g_local = gt_of_pair[sel]
-        starts = np.r_[0, np.flatnonzero(np.diff(g_local)) + 1]
-        free = available[sel] & ~taken[pred_local[sel]]
-        pos = np.where(free, np.arange(len(sel))[:, None], big)
-        first = np.minimum.reduceat(pos, starts, axis=0)  # (G_k, T)
-        hit = first != big
-        gi, ti = np.nonzero(hit)
-        pair_idx = sel[first[gi, ti]]
-        chosen[g_local[starts[gi]], ti] = pair_idx
-        taken[pred_local[pair_idx], ti] = True
-    return gts, chosen
-
-
-# ----------------------------------------------------------------------------------------------------------------------
-# Exact assignment
-# ----------------------------------------------------------------------------------------------------------------------
-
-
-def max_weight_matching(weights: np.ndarray) -> list[tuple[int, int]]:
-    """Maximum-weight bipartite matching of a small non-negative weight matrix (Hungarian algorithm, O(n^3)).
-
-    Pairs with weight 0 are never reported as matched (they stand for "cannot match", as in the Waymo matcher,
-    EVALUATION.md §2.3). Among several optimal matchings the one found depends on the algorithm's visiting order.
-
-    Args:
-        weights: (R, C) non-negative numbers (e.g. quantised IoU).
-
-    Returns:
-        ``(row, col)`` pairs of the matching.
-    """
-    w = np.asarray(weights, np.float64)
-    r, c = w.shape
-    if r == 0 or c == 0:
-        return []
-    n = max(r, c)
-    cost = np.zeros((n + 1, n + 1))
-    cost[1 : r + 1, 1 : c + 1] = -w  # minimise -weight on a square matrix (padding costs 0)
-    u = np.zeros(n + 1)
-    v = np.zeros(n + 1)
-    p = np.zeros(n + 1, np.int64)  # p[j]: row assigned to column j (1-based, 0 = none)
-    way = np.zeros(n + 1, np.int64)
-    for i in range(1, n + 1):
-        p[0] = i
-        j0 = 0
-        minv = np.full(n + 1, math.inf)
-        used = np.zeros(n + 1, bool)
-        while True:
-            used[j0] = True
-            i0 = p[j0]
-            cur = cost[i0, 1:] - u[i0] - v[1:]
-            free = ~used[1:]
-            better = free & (cur < minv[1:])
-            minv[1:][better] = cur[better]
-            way[1:][better] = j0
-            cand = np.where(free, minv[1:], math.inf)
-            j1 = int(np.argmin(cand)) + 1
-            delta = cand[j1 - 1]
-            u[p[used]] += delta
-            v[used] -= delta
-            minv[1:][free] -= delta
-            j0 = j1
-            if p[j0] == 0:
-                break
-        while True:
-            j1 = way[j0]
-            p[j0] = p[j1]
-            j0 = j1
-            if j0 == 0:
-                break
-    out = []
-    for j in range(1, c + 1):
-        i = int(p[j])
-        if 1 <= i <= r and w[i - 1, j - 1] > 0:
-            out.append((i - 1, j - 1))
-    return sorted(out)
-
-
-# ----------------------------------------------------------------------------------------------------------------------
-# One frame, for scenes
-# ----------------------------------------------------------------------------------------------------------------------
+    a = np.asarray(boxes_a, np.float64).reshape(-1, 7)
+    b = np.asarray(boxes_b, np.float64).reshape(-1, 7)
+    ia, ib = frame_pairs(np.zeros(len(a), np.int64), np.zeros(len(b), np.int64))
+    out = np.zeros((len(a), len(b)))
+    out[ia, ib] = pair_overlaps(a, b, ia, ib, kind)
+    return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -631,26 +496,38 @@ def match_frame(
     iou_threshold: float,
     *,
     kind: Literal["bev", "3d"] = "3d",
+    overlaps: np.ndarray | None = None,
 ) -> FrameMatch:
-    """Score-ordered greedy matching of one frame (COCO style): each prediction, best score first, takes the free
-    ground truth it overlaps most, if that IoU reaches ``iou_threshold``.
+    """Score-ordered greedy matching of one frame (COCO / TIDE style): each prediction, best score first (stable),
+    takes the free ground truth it overlaps most (the first on ties), if that IoU reaches ``iou_threshold`` and is
+    positive.
 
-    A simple, class-agnostic view for scenes (pass one class at a time for per-class status); the metrics use the
-    official matchers in :mod:`workbench.analysis.kitti_ap` and :mod:`workbench.analysis.waymo_ap`.
+    Class-agnostic: pass one class at a time, at its :func:`match_threshold`, for per-class status. This is the one
+    status matcher of the project (the viewers' TP/FP/FN colours and the false-positive analysis's TP); the metrics
+    use the official matchers of :mod:`workbench.analysis.metric_matchers` instead.
 
-    Shape:
-        gt_boxes (M, 7), pred_boxes (K, 7) LiDAR boxes; pred_scores (K,).
+    Args:
+        gt_boxes: (M, 7) LiDAR boxes.
+        pred_boxes: (K, 7) LiDAR boxes.
+        pred_scores: (K,) confidences.
+        iou_threshold: the match IoU.
+        kind: BEV or 3D IoU.
+        overlaps: (K, M) IoU of these boxes when the caller already has it (:func:`overlap_matrix` with the same
+            ``kind``); computed here otherwise.
     """
     gt_boxes = np.asarray(gt_boxes, np.float64).reshape(-1, 7)
     pred_boxes = np.asarray(pred_boxes, np.float64).reshape(-1, 7)
     m, k = len(gt_boxes), len(pred_boxes)
-    ip, ig = frame_pairs(np.zeros(k, np.int64), np.zeros(m, np.int64))
-    ov = np.zeros((k, m))
-    ov[ip, ig] = pair_overlaps(pred_boxes, gt_boxes, ip, ig, kind)
+    scores = np.asarray(pred_scores, np.float64).reshape(-1)
+    if len(scores) != k:
+        raise ValueError(f"{k} predicted boxes but {len(scores)} scores")
+    ov = overlap_matrix(pred_boxes, gt_boxes, kind) if overlaps is None else np.asarray(overlaps, np.float64)
+    if ov.shape != (k, m):
+        raise ValueError(f"overlaps must be ({k}, {m}), got {ov.shape}")
     pred_gt = np.full(k, -1, np.int64)
     gt_pred = np.full(m, -1, np.int64)
     iou = np.zeros(k)
-    for p in np.argsort(-np.asarray(pred_scores, np.float64), kind="stable"):
+    for p in np.argsort(-scores, kind="stable"):
         if m == 0:
             break
         row = np.where(gt_pred < 0, ov[p], -1.0)

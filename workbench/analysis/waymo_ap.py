@@ -12,11 +12,12 @@ The protocol of the Waymo Open Dataset metrics (`../shared/reference/EVALUATION.
   (``range_mode="3d"``); ``"bev"`` uses ``hypot(x, y)`` instead. Our LiDAR frame has its origin at the sensor, Waymo's
   vehicle frame on the ground below the vehicle, so the buckets are comparable but not identical in meaning.
 * **Matching** (§2.3): per frame, shard and score cutoff, a maximum-weight assignment (Hungarian) on quantised 3D IoU
-  ``round(IoU * 1e6)`` over the pairs with ``IoU >= threshold`` (0.7 Vehicle, 0.5 Pedestrian and Cyclist; float32
-  comparison as in the C++). Components of the candidate graph with one ground truth are solved in closed form (the
-  best-IoU available prediction), vectorised over frames and cutoffs; components where several ground truths compete
-  go through :func:`workbench.analysis.matching.max_weight_matching`. Ties between equal quantised weights may be
-  broken differently from the C++ Hungarian; that changes which prediction is the TP (APH), never the TP count.
+  ``round(IoU * 1e6)`` over the pairs with ``IoU >= threshold`` (:data:`workbench.analysis.matching.MATCH_IOU`: 0.7
+  Vehicle, 0.5 Pedestrian and Cyclist; float32 comparison as in the C++). Components of the candidate graph with one
+  ground truth are solved in closed form (the best-IoU available prediction), vectorised over frames and cutoffs;
+  components where several ground truths compete go through
+  :func:`workbench.analysis.metric_matchers.max_weight_matching`. Ties between equal quantised weights may be broken
+  differently from the C++ Hungarian; that changes which prediction is the TP (APH), never the TP count.
 * **PR treatment** (§2.4-2.5): 101 fixed score cutoffs 0.00, 0.01, ..., 0.99, 1.0 (float32, ``score >= cutoff``);
   precision ``TP / (TP + FP)`` (0 when there are no predictions), heading-weighted precision ``sum(h) / (TP + FP)``
   with ``h = clamp(1 - |d heading| / pi, 0, 1)`` (wrapped to [0, pi]), recall ``TP / (TP + FN)``, and precision 1 where
@@ -36,19 +37,13 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
+from tqdm.auto import tqdm
 
 from detector.data.io import KITTI_LABEL_CLASSES
-from workbench.analysis.matching import (
-    EvalInputs,
-    connected_components,
-    frame_pairs,
-    max_weight_matching,
-    pair_overlaps,
-    sequential_match,
-)
+from workbench.analysis.matching import MATCH_IOU, EvalInputs, frame_pairs, pair_overlaps
+from workbench.analysis.metric_matchers import connected_components, max_weight_matching, sequential_match
 
 __all__ = [
-    "IOU_THRESHOLDS",
     "LEVELS",
     "LEVEL_2_MAX_POINTS",
     "RANGE_BUCKETS",
@@ -66,7 +61,6 @@ __all__ = [
 #: Categories by their KITTI name (the ``category`` column of ``metrics.csv``), and the Waymo type each stands for.
 WAYMO_CATEGORIES: tuple[str, ...] = ("Car", "Pedestrian", "Cyclist")
 WAYMO_NAMES = {"Car": "Vehicle", "Pedestrian": "Pedestrian", "Cyclist": "Cyclist"}
-IOU_THRESHOLDS = {"Car": 0.7, "Pedestrian": 0.5, "Cyclist": 0.5}
 LEVELS: tuple[str, ...] = ("LEVEL_1", "LEVEL_2")
 LEVEL_2_MAX_POINTS = 5
 #: ``(name, low, high)`` of the RANGE breakdown, metres, ``low <= range < high``.
@@ -279,8 +273,6 @@ def evaluate_waymo(
     Raises:
         ValueError: LiDAR boxes or point counts are missing.
     """
-    from tqdm.auto import tqdm
-
     gt, pred = inputs.gt, inputs.pred
     if gt.boxes_lidar is None or pred.boxes_lidar is None or gt.num_points is None:
         raise ValueError("Waymo-style metrics need LiDAR boxes and per-box point counts (calibration and points)")
@@ -310,8 +302,8 @@ def evaluate_waymo(
     same = g_cat[ia] == p_cat[ib]
     ia, ib = ia[same], ib[same]
     thr_of_gt = np.ones(len(gt), np.float32)
-    for c, t in IOU_THRESHOLDS.items():
-        thr_of_gt[g_cat == c] = t
+    for c in WAYMO_CATEGORIES:
+        thr_of_gt[g_cat == c] = MATCH_IOU[c]
     iou = pair_overlaps(gt.boxes_lidar, pred.boxes_lidar, ia, ib, "3d", floor=thr_of_gt[ia] * (1 - 1e-6))
     thr = thr_of_gt[ia]
     ok = iou.astype(np.float32) >= thr
@@ -346,7 +338,7 @@ def evaluate_waymo(
                     category=cat,
                     level=LEVELS[level - 1],
                     range=rng_name,
-                    iou_threshold=IOU_THRESHOLDS[cat],
+                    iou_threshold=MATCH_IOU[cat],
                     num_gt=n_gt,
                     tp=tp,
                     fp=fp,
