@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import hashlib
 import json
 import shutil
 import subprocess
@@ -35,11 +36,16 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from detector.checkpoint import load_checkpoint
+from detector.data.io import atomic_write
+from workbench.analysis.breakdown import compare_runs
+from workbench.analysis.matching import MATCH_IOU
+from workbench.analysis.plots import plot_range_comparison, save_figure
+
 REPO = Path(__file__).resolve().parents[1]
 OUT = REPO / "assets" / "models"
 PRESETS = {"pop_rcnn_v_lite": "POP-RCNN-V lite", "voxel_rcnn_lite": "Voxel-RCNN lite"}
 TARGETS = {"Car": 75.0, "Pedestrian": 50.0, "Cyclist": 50.0}  # issue 11: POP-RCNN-V lite, 3D AP R40 Moderate
-STRICT_IOU = {"Car": 0.7, "Pedestrian": 0.5, "Cyclist": 0.5}
 LIMIT_MB = 25.0
 STAGES = ("backbone3d", "bev", "rpn", "pop_pool", "pop_fuse", "roi_head")
 
@@ -69,7 +75,7 @@ def kitti_table(metrics: dict[str, pd.DataFrame]) -> str:
         for c in TARGETS:
             for d in ("Easy", "Moderate", "Hard"):
                 sel = m[
-                    (m.metric == "kitti_3d_r40") & (m.category == c) & (m.difficulty == d) & (m.iou == STRICT_IOU[c])
+                    (m.metric == "kitti_3d_r40") & (m.category == c) & (m.difficulty == d) & (m.iou == MATCH_IOU[c])
                 ]
                 cells.append(fmt(float(sel.value.iloc[0]), int(sel.num_gt.iloc[0])) if len(sel) else "n/a")
         rows.append(f"| {title} | " + " | ".join(cells) + " |")
@@ -90,9 +96,7 @@ def range_table(cmp: pd.DataFrame, a: str, b: str) -> str:
 
 
 def plot_curves(logs: dict[str, pd.DataFrame], total: int, path: Path) -> None:
-    from matplotlib.figure import Figure
-
-    from workbench.analysis.plots import save_figure
+    from matplotlib.figure import Figure  # optional heavy dependency: loaded only when the card is drawn
 
     fig = Figure(figsize=(13, 3.6), layout="constrained")
     axes = fig.subplots(1, 4)
@@ -172,9 +176,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--swa-from", type=int, help="average the snapshots from this iteration on (default: half the "
                    "shipped iteration; 0 = the snapshot alone)")  # fmt: skip
     args = p.parse_args(argv)
-    from workbench.analysis.breakdown import compare_runs
-    from workbench.analysis.plots import plot_range_comparison, save_figure
-
     work: Path = args.work
     tag = f"iter_{args.iteration:06d}" if args.iteration else "model"
     ckpts, logs, metrics, train_cfgs, alone, averaged = {}, {}, {}, {}, {}, {}
@@ -239,7 +240,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     pop = ma[(ma.metric == "kitti_3d_r40") & (ma.difficulty == "Moderate")]
     status = []
     for c, target in TARGETS.items():
-        sel = pop[(pop.category == c) & (pop.iou == STRICT_IOU[c])]
+        sel = pop[(pop.category == c) & (pop.iou == MATCH_IOU[c])]
         v = float(sel.value.iloc[0]) if len(sel) else float("nan")
         status.append(f"| {c} | {target:.0f} | {fmt(v)} | {'**met**' if v >= target else 'not yet'} |")
     res = timing["results"]
@@ -379,8 +380,6 @@ threads, this project's 2-core machine; seconds):
   your data.
 - Narrow `lite` presets sized for CPU training: every stage of the paper's design, far fewer channels than the paper.
 """
-    from detector.data.io import atomic_write
-
     with atomic_write(args.out / "README.md") as f:
         f.write(card)
     print(f"wrote {args.out / 'README.md'} and the checkpoints of iteration {iteration}")
@@ -389,15 +388,11 @@ threads, this project's 2-core machine; seconds):
 
 def sha256(path: Path) -> str:
     """Hex SHA-256 of a file (the card names the exact files it describes; ``tests/test_demo_models.py`` checks)."""
-    import hashlib
-
     with open(path, "rb") as f:
         return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 def _parameters(ckpt: Path) -> int:
-    from detector.checkpoint import load_checkpoint
-
     return sum(p.numel() for p in load_checkpoint(ckpt).parameters())
 
 

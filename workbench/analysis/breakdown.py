@@ -22,12 +22,11 @@ from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
+import pandas as pd
 
 from detector.data.io import atomic_write
 
 if TYPE_CHECKING:
-    import pandas as pd
-
     from workbench.analysis.kitti_ap import KittiResult
     from workbench.analysis.waymo_ap import WaymoResult
 
@@ -78,8 +77,6 @@ def metrics_table(
         waymo: Waymo-style shards; each gives a ``waymo_ap`` and a ``waymo_aph`` row.
         include_2d: also ``kitti_bbox_*`` and ``kitti_aos_*`` rows (not part of ``metrics.csv``).
     """
-    import pandas as pd
-
     rows = []
     if kitti is not None:
         for c in kitti.curves:
@@ -158,8 +155,6 @@ def recall_by_points(waymo: WaymoResult, bins: tuple[int, ...] = POINT_BINS) -> 
     cutoff 0) assigns it a prediction. Columns: ``category``, ``points`` (bin label), ``low``, ``num_gt``, ``recall``
     (percent, NaN for an empty bin).
     """
-    import pandas as pd
-
     edges = [*bins, math.inf]
     rows = []
     for cat in _CATS:
@@ -197,8 +192,6 @@ def _fmt(row: pd.Series | None) -> str:
 
 def table_i(ours: pd.DataFrame, published: pd.DataFrame, *, label: str = THIS_RUN) -> pd.DataFrame:
     """The layout of the paper's Table I (Waymo by object type): mAP and mAPH per category and level."""
-    import pandas as pd
-
     short = {"Car": "Veh.", "Pedestrian": "Ped.", "Cyclist": "Cyc."}
     cols = [f"{short[c]} {lv} {k}" for c in _CATS for lv in ("L1", "L2") for k in ("mAP", "mAPH")]
 
@@ -219,8 +212,6 @@ def table_i(ours: pd.DataFrame, published: pd.DataFrame, *, label: str = THIS_RU
 
 def table_range(ours: pd.DataFrame, published: pd.DataFrame, category: str, *, label: str = THIS_RUN) -> pd.DataFrame:
     """The layout of the paper's Tables II-IV (one category by range): ``mAP/mAPH`` per level and range bucket."""
-    import pandas as pd
-
     table_no = {"Car": "II", "Pedestrian": "III", "Cyclist": "IV"}[category]
     cols = [f"{lv} {r}" for lv in ("L1", "L2") for r in ("0-30m", "30-50m", "50m-inf")]
 
@@ -242,8 +233,6 @@ def table_range(ours: pd.DataFrame, published: pd.DataFrame, category: str, *, l
 
 def table_kitti_val(ours: pd.DataFrame, published: pd.DataFrame, *, label: str = THIS_RUN) -> pd.DataFrame:
     """The layout of the paper's KITTI val table: 3D AP R40 (IoU 0.7 Car, 0.5 Cyclist), Easy/Moderate/Hard."""
-    import pandas as pd
-
     cols = [f"{c} {d}" for c in ("Car", "Cyclist") for d in ("Easy", "Mod.", "Hard")]
 
     def cells(df: pd.DataFrame, strict: bool, **extra: object) -> list[str]:
@@ -263,8 +252,6 @@ def table_kitti_val(ours: pd.DataFrame, published: pd.DataFrame, *, label: str =
 
 def kitti_summary_table(ours: pd.DataFrame) -> pd.DataFrame:
     """All our KITTI rows: one row per (metric, IoU set), columns category x difficulty."""
-    import pandas as pd
-
     k = ours[ours["metric"].str.startswith("kitti_")]
     rows = []
     for (metric, oset), grp in k.groupby(["metric", "overlap_set"], sort=False):
@@ -280,8 +267,6 @@ def kitti_summary_table(ours: pd.DataFrame) -> pd.DataFrame:
 
 def waymo_summary_table(ours: pd.DataFrame) -> pd.DataFrame:
     """All our Waymo-style rows: one row per (category, level), columns ``AP/APH (num_gt)`` per range."""
-    import pandas as pd
-
     w = ours[ours["metric"].isin(("waymo_ap", "waymo_aph"))]
     rows = []
     for c in _CATS:
@@ -309,8 +294,6 @@ def compare_runs(tables: Mapping[str, pd.DataFrame], *, ranges: Sequence[str] = 
         One row per (category, level, range) with columns ``AP <a>``, ``AP <b>``, ``AP <a> − <b>``, the same for APH,
         ``num_gt`` and ``low_gt``; a cell without ground truth is NaN.
     """
-    import pandas as pd
-
     if len(tables) != 2:
         raise ValueError(f"compare_runs takes exactly two runs, got {len(tables)}")
     (a, ta), (b, tb) = tables.items()

@@ -15,10 +15,9 @@ printed. Table I reports "mAP/mAPH"; the paper's KITTI tables are 3D AP R40 at I
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+import pandas as pd
 
-if TYPE_CHECKING:
-    import pandas as pd
+from workbench.analysis.matching import MATCH_IOU
 
 __all__ = [
     "ABLATION_COMPONENTS",
@@ -31,13 +30,13 @@ __all__ = [
     "RUNTIME",
     "SOURCE",
     "TABLE_I",
-    "WOD_IOU",
     "published_table",
 ]
 
 SOURCE = "POP-RCNN paper (published numbers; Waymo Open Dataset val / KITTI val, not this dataset)"
-WOD_IOU = {"Car": 0.7, "Pedestrian": 0.5, "Cyclist": 0.5}
-KITTI_IOU = {"Car": 0.7, "Cyclist": 0.5}
+#: IoU of the Table V rows (KITTI val, Car and Cyclist only): the project's one table restricted to those classes.
+#: Tables I-IV (Waymo) use :data:`workbench.analysis.matching.MATCH_IOU` as it is; both are the official thresholds.
+KITTI_IOU = {c: MATCH_IOU[c] for c in ("Car", "Cyclist")}
 
 #: Table I, WOD val by object type: (method, group, (Veh L1 mAP, mAPH, Veh L2 mAP, mAPH, Ped L1 ..., Cyc L2 mAPH)).
 TABLE_I: tuple[tuple[str, str, tuple[float | None, ...]], ...] = (
@@ -185,8 +184,6 @@ def published_table() -> pd.DataFrame:
     ``metric`` is ``waymo_ap`` / ``waymo_aph`` (Tables I-IV) or ``kitti_3d_r40`` (Table V); ``value`` in percent;
     ``None`` entries of the paper are left out. Categories use the KITTI names (``Car`` = Waymo Vehicle).
     """
-    import pandas as pd
-
     rows = []
     wod = "Waymo Open Dataset val (published)"
     for method, group, vals in TABLE_I:
@@ -194,7 +191,7 @@ def published_table() -> pd.DataFrame:
             if v is None:
                 continue
             cat, level, kind = _CATS[k // 4], ("LEVEL_1", "LEVEL_2")[(k // 2) % 2], ("waymo_ap", "waymo_aph")[k % 2]
-            rows.append(("I", method, group, wod, kind, cat, level, "all", WOD_IOU[cat], v))
+            rows.append(("I", method, group, wod, kind, cat, level, "all", MATCH_IOU[cat], v))
     for table, cat, data in (
         ("II", "Car", RANGE_CAR),
         ("III", "Pedestrian", RANGE_PEDESTRIAN),
@@ -204,7 +201,7 @@ def published_table() -> pd.DataFrame:
             for k, v in enumerate(vals):
                 if v is not None:
                     kind = ("waymo_ap", "waymo_aph")[k % 2]
-                    rows.append((table, method, "", wod, kind, cat, level, _RANGES[k // 2], WOD_IOU[cat], v))
+                    rows.append((table, method, "", wod, kind, cat, level, _RANGES[k // 2], MATCH_IOU[cat], v))
     for group, method, vals in KITTI_VAL:
         for k, v in enumerate(vals):
             if v is not None:

@@ -1,8 +1,8 @@
 """Figures of the evaluation report: AP vs range per class, precision-recall curves, recall vs points in box.
 
-Matplotlib is imported inside each function (``matplotlib.figure.Figure``, no pyplot, no global backend), so
-importing this module costs nothing and the figures render headless. Each function returns a ``Figure``;
-:func:`save_figure` writes it atomically as PNG.
+Matplotlib (an optional heavy dependency) is imported inside the functions that draw (``matplotlib.figure.Figure``,
+no pyplot, no global backend), so importing this module does not load it and the figures render headless. Each
+function returns a ``Figure``; :func:`save_figure` writes it atomically as PNG.
 """
 
 from __future__ import annotations
@@ -13,16 +13,16 @@ from collections.abc import Mapping
 from typing import TYPE_CHECKING
 
 import numpy as np
+import pandas as pd
 
 from detector.data.io import atomic_write
+from workbench.analysis.breakdown import MIN_RELIABLE_GT
+from workbench.analysis.kitti_ap import MIN_OVERLAPS, KittiResult
+from workbench.analysis.waymo_ap import WaymoResult
 
 if TYPE_CHECKING:
-    import pandas as pd
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
-
-    from workbench.analysis.kitti_ap import KittiResult
-    from workbench.analysis.waymo_ap import WaymoResult
 
 __all__ = ["plot_ap_vs_range", "plot_pr_curves", "plot_range_comparison", "plot_recall_vs_points", "save_figure"]
 
@@ -33,7 +33,7 @@ _COLOURS = {"LEVEL_1": "#1f77b4", "LEVEL_2": "#d62728"}
 
 
 def _figure(ncols: int, nrows: int = 1, width: float = 4.2, height: float = 3.4) -> tuple[Figure, np.ndarray]:
-    from matplotlib.figure import Figure
+    from matplotlib.figure import Figure  # optional heavy dependency, loaded only when a figure is drawn
 
     fig = Figure(figsize=(width * ncols, height * nrows), layout="constrained")
     axes = np.asarray(fig.subplots(nrows, ncols, squeeze=False))
@@ -99,9 +99,7 @@ def plot_range_comparison(tables: Mapping[str, pd.DataFrame], metric: str = "way
     back). Cells resting on fewer than
     41 ground truths are drawn hollow; cells without ground truth are left out.
     """
-    from matplotlib import colormaps
-
-    from workbench.analysis.breakdown import MIN_RELIABLE_GT
+    from matplotlib import colormaps  # optional heavy dependency, loaded only when a figure is drawn
 
     fig, axes = _figure(3, height=4.0)
     x = np.arange(len(_RANGES))
@@ -149,7 +147,7 @@ def plot_pr_curves(kitti: KittiResult | None, waymo: WaymoResult | None) -> Figu
                     recall = c.tp / np.maximum(c.tp + c.fn, 1)
                     label = f"{diff} R40 {c.ap_r40:.1f} (n={c.num_gt})"
                     ax.plot(recall, c.precision[:n], ".-", ms=3, color=colour, label=label)
-            ax.set_title(f"KITTI 3D {cat} (IoU {0.7 if cat == 'Car' else 0.5})")
+            ax.set_title(f"KITTI 3D {cat} (IoU {MIN_OVERLAPS['strict']['3d'][cat]:g})")
             _pr_axes(ax)
         r += 1
     if waymo is not None:
