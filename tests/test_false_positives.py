@@ -11,16 +11,14 @@ import pytest
 
 from detector.data import io
 from detector.stages import Detections
+from workbench.analysis.error_oracle import FIX_TYPES, average_precision, delta_ap
 from workbench.analysis.false_positives import (
     ERROR_TYPES,
-    FIX_TYPES,
     STATUSES,
     ErrorConfig,
     FrameDetections,
     attribute_frame,
     attribute_frames,
-    average_precision,
-    delta_ap,
     false_positive_table,
     miss_table,
 )

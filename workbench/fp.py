@@ -6,8 +6,8 @@ Usage::
         --out OUT_DIR [--top K] [--rerun-save fp.rrd] [--iou 3d|bev]
 
 Every detection is attributed TIDE-style (TP, Loc, Cls, Dupe, Bkg, Both; unmatched GT are Miss) and the oracle ΔAP of
-each type is computed per class and range bucket — definitions in :mod:`workbench.analysis.false_positives` and
-`../shared/reference/EVALUATION.md` §3. ``OUT_DIR`` receives:
+each type is computed per class and range bucket — definitions in :mod:`workbench.analysis.false_positives`,
+:mod:`workbench.analysis.error_oracle` and `../shared/reference/EVALUATION.md` §3. ``OUT_DIR`` receives:
 
 * ``false_positives.csv`` — one row per false positive (``frame, det_index, category, score, error_type, best_iou,
   gt_index, gt_category, distance, num_points, possibly_unlabelled``, the LiDAR box, and ``dadcs_*`` columns when the
@@ -63,13 +63,13 @@ from detector.data.fov import model_points
 from detector.data.io import Calibration, KittiObject, LabelError, atomic_write
 from detector.data.kitti import KittiDataset, KittiFrame, labels_to_lidar
 from workbench.analysis.breakdown import to_markdown, unknown_classes_note
+from workbench.analysis.error_oracle import RANGES, delta_ap
 from workbench.analysis.false_positives import (
     ERROR_TYPES,
     ErrorConfig,
     FrameDetections,
     FrameErrors,
     attribute_frames,
-    delta_ap,
     error_counts,
     false_positive_table,
     miss_table,
@@ -188,7 +188,7 @@ def build_report(counts: pd.DataFrame, dap: pd.DataFrame, config: ErrorConfig, i
         to_markdown(counts),
         "",
     ]
-    for rname in ("all", "0-30", "30-50", "50+"):
+    for rname in RANGES:
         sel = dap[dap["range"] == rname]
         if sel.empty:
             continue

@@ -12,7 +12,8 @@ module                        content
 ``breakdown``                 the tidy results table, ``metrics.csv``, recall vs points, the paper layouts
 ``paper``                     the POP-RCNN paper's published numbers (a different dataset; labelled as such)
 ``plots``                     report figures (matplotlib imported lazily)
-``false_positives``           TIDE-style error attribution in 3D, ΔAP per error type, the FP table (§3)
+``false_positives``           TIDE-style error attribution in 3D (TP through ``match_frame``), the FP table (§3)
+``error_oracle``              TIDE's oracle: ΔAP per error type, class and range bucket (§3)
 ============================  ==============================================================================
 
 Typical use::
