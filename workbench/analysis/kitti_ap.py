@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
+from tqdm.auto import tqdm
 
 from workbench.analysis.matching import (
     EvalInputs,
@@ -359,8 +360,6 @@ def evaluate_kitti(
         A :class:`KittiResult` (``curve.ap_r40``, ``curve.ap_r11`` in percent; ``unknown_classes`` counts the lines
         of classes KITTI does not know, which take no part but as don't-care regions).
     """
-    from tqdm.auto import tqdm
-
     for c in categories:
         if c not in ALL_CLASSES:
             raise ValueError(f"unknown KITTI class {c!r}; expected one of {', '.join(ALL_CLASSES)}")
