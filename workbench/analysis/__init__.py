@@ -4,14 +4,16 @@
 module                        content
 ============================  ==============================================================================
 ``matching``                  columnar inputs (:class:`ObjectTable`, :class:`EvalInputs`, :func:`build_inputs`),
-                              within-frame pairs and exact IoU, the vectorised greedy matcher, Hungarian,
-                              one-frame TP/FP/FN status (:func:`match_frame`)
+                              within-frame pairs and exact IoU, the one class -> IoU table (``MATCH_IOU``) and the
+                              one greedy matcher for TP/FP/FN status (:func:`match_frame`; viewers and ``fp``)
+``metric_matchers``           the official metrics' matchers: KITTI's vectorised greedy matcher, Hungarian (Waymo)
 ``kitti_ap``                  official KITTI AP: R40/R11, 2D/BEV/3D, AOS, Easy/Moderate/Hard (§1)
 ``waymo_ap``                  Waymo-style AP/APH by LEVEL_1/2, type and range (§2)
 ``breakdown``                 the tidy results table, ``metrics.csv``, recall vs points, the paper layouts
 ``paper``                     the POP-RCNN paper's published numbers (a different dataset; labelled as such)
 ``plots``                     report figures (matplotlib imported lazily)
-``false_positives``           TIDE-style error attribution in 3D, ΔAP per error type, the FP table (§3)
+``false_positives``           TIDE-style error attribution in 3D (TP through ``match_frame``), the FP table (§3)
+``error_oracle``              TIDE's oracle: ΔAP per error type, class and range bucket (§3)
 ============================  ==============================================================================
 
 Typical use::

@@ -1,13 +1,15 @@
-"""TIDE-style error attribution for 3D boxes, ΔAP per error type, and a table of every false positive.
+"""TIDE-style error attribution for 3D boxes and a table of every false positive (ΔAP: :mod:`.error_oracle`).
 
 Definitions follow TIDE (`../shared/reference/EVALUATION.md` §3.1), adapted to LiDAR boxes as issue 7 asks (§3.2 lists
 the partial 3D adaptations that exist; none has a ΔAP oracle):
 
-* **Matching** (per frame, :func:`attribute_frame`): detections sorted by score (descending, stable); each takes the
-  same-class, still-unused ground truth it overlaps most and is a **TP** when that IoU reaches the match threshold of
-  its class (:attr:`ErrorConfig.match_iou`, 0.7 / 0.5 / 0.5 for Car / Pedestrian / Cyclist). IoU is BEV or 3D
-  (:attr:`ErrorConfig.iou`), from :func:`detector.boxes.iou_bev` / :func:`detector.boxes.iou_3d`, one (K, M) matrix per
-  frame.
+* **Matching** (per frame, :func:`attribute_frame`): per class, :func:`workbench.analysis.matching.match_frame` — the
+  one status matcher, the same the viewers colour TP/FP/FN with: detections sorted by score (descending, stable);
+  each takes the same-class, still-unused ground truth it overlaps most and is a **TP** when that IoU reaches the
+  match threshold of its class (:attr:`ErrorConfig.match_iou`, by default
+  :data:`workbench.analysis.matching.MATCH_IOU`: 0.7 / 0.5 / 0.5 for Car / Pedestrian / Cyclist). IoU is BEV or 3D
+  (:attr:`ErrorConfig.iou`), one exact (K, M) matrix per frame (:func:`workbench.analysis.matching.overlap_matrix`)
+  that serves the matching and the error tests alike.
 * Every other detection gets the first type that applies (TIDE's order): **Loc** — max same-class IoU (used or unused
   GT) in ``[background_iou, match)``; **Cls** — max IoU with a GT of another class ``>=`` that GT class's match
   threshold; **Dupe** — max IoU with an already matched same-class GT ``>=`` the match threshold; **Bkg** — IoU
@@ -18,17 +20,13 @@ the partial 3D adaptations that exist; none has a ΔAP oracle):
   (:data:`detector.data.io.KITTI_LABEL_CLASSES`) nor :attr:`ErrorConfig.classes` knows is left out like DontCare, a
   detection of such a class is dropped like those of other classes; both are counted
   (:attr:`FrameErrors.unknown_classes`, :func:`unknown_class_counts`) and warned about once.
-* **Oracle** (:func:`delta_ap`): fixing a type alone — Loc/Cls: the highest-scoring error on each unmatched GT becomes a
-  TP (a Cls error takes the GT's class), the other errors of that type are removed; Dupe/Bkg/Both: those detections
-  are removed; Miss: those GT leave the positive count. ``ΔAP = max(AP_fixed - AP, 0)``; ``All`` fixes every type at
-  once (AP 100 wherever a class has GT or detections).
-* **AP**: :func:`workbench.analysis.waymo_ap.mean_average_precision` (the Waymo metrics' trapezoid AP over the
-  precision envelope, EVALUATION.md §2.5) on the per-detection PR points of one class, ties in score merged, × 100.
-  Unlike KITTI R40 it reaches 100 on a perfect tiny case, which keeps the oracle's numbers readable on small splits.
-  A cell without GT scores 100 without detections and 0 with some.
-* **Range buckets** 0-30 / 30-50 / 50+ m (:func:`workbench.analysis.waymo_ap.range_bucket`, 3D or BEV centre
-  distance): a GT by its own centre; a detection by the centre of the GT its status refers to (TP, Loc, Cls, Dupe),
-  otherwise by its own centre — so a fixed error stays in its GT's bucket.
+* **Distances**: every GT and detection carries its centre's range (:func:`workbench.analysis.waymo_ap.range_bucket`,
+  3D or BEV, :attr:`ErrorConfig.range_mode`); the ΔAP oracle (:func:`workbench.analysis.error_oracle.delta_ap`)
+  buckets them.
+
+Input is one :class:`FrameDetections` per frame: LiDAR boxes, names and scores, built from the model's
+:class:`detector.stages.Detections` (:meth:`FrameDetections.from_detections`, with the DADCS numbers of each box) or,
+at the disk boundary, from KITTI label / result lines (:meth:`FrameDetections.from_kitti`).
 
 The false-positive table (:func:`false_positive_table`) has one row per non-TP detection; a **possibly unlabelled
 object** is a Bkg false positive with ``score >= unlabelled_min_score`` and ``>= unlabelled_min_points`` LiDAR points
@@ -38,33 +36,31 @@ inside its box (defaults 0.5 and 20; :class:`ErrorConfig`): a confident detectio
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from types import MappingProxyType
-from typing import TYPE_CHECKING, Literal
+from typing import Literal
 
 import numpy as np
+import pandas as pd
 import torch
+from tqdm.auto import tqdm
 
-from detector.boxes import count_points_in_boxes, iou_3d, iou_bev
-from detector.data.io import KITTI_LABEL_CLASSES, unknown_classes, warn_unknown_classes
-from workbench.analysis.waymo_ap import mean_average_precision, range_bucket
-
-if TYPE_CHECKING:
-    import pandas as pd
+from detector.boxes import count_points_in_boxes
+from detector.data.io import KITTI_LABEL_CLASSES, Calibration, KittiObject, unknown_classes, warn_unknown_classes
+from detector.data.kitti import labels_to_lidar
+from detector.stages import DensityScores, Detections
+from workbench.analysis.matching import DEFAULT_MATCH_IOU, MATCH_IOU, match_frame, overlap_matrix
+from workbench.analysis.waymo_ap import range_bucket
 
 __all__ = [
     "ERROR_TYPES",
-    "FIX_TYPES",
     "FP_COLUMNS",
-    "RANGES",
     "STATUSES",
     "ErrorConfig",
+    "FrameDetections",
     "FrameErrors",
-    "FrameInput",
     "attribute_frame",
     "attribute_frames",
-    "average_precision",
-    "delta_ap",
     "error_counts",
     "false_positive_table",
     "miss_table",
@@ -74,9 +70,6 @@ __all__ = [
 #: Status codes of a detection: TP, then the five false-positive types in TIDE's order of precedence.
 ERROR_TYPES: tuple[str, ...] = ("Loc", "Cls", "Dupe", "Bkg", "Both")
 STATUSES: tuple[str, ...] = ("TP", *ERROR_TYPES)
-#: Types the oracle can fix (``All`` fixes every one at once).
-FIX_TYPES: tuple[str, ...] = (*ERROR_TYPES, "Miss", "All")
-RANGES: tuple[str, ...] = ("all", "0-30", "30-50", "50+")
 _TP, _LOC, _CLS, _DUPE, _BKG, _BOTH = range(6)
 
 
@@ -86,11 +79,10 @@ class ErrorConfig:
 
     classes: tuple[str, ...] = ("Car", "Pedestrian", "Cyclist")
     """Evaluated classes: detections of other classes are dropped, GT of other classes only feed the Cls / Bkg tests."""
-    match_iou: Mapping[str, float] = field(
-        default_factory=lambda: MappingProxyType({"Car": 0.7, "Pedestrian": 0.5, "Cyclist": 0.5})
-    )
-    """Match (TIDE ``pos_threshold``) per class; classes not listed use :attr:`default_match_iou`."""
-    default_match_iou: float = 0.5
+    match_iou: Mapping[str, float] = field(default_factory=lambda: MappingProxyType(dict(MATCH_IOU)))
+    """Match (TIDE ``pos_threshold``) per class, by default the project's one table
+    (:data:`workbench.analysis.matching.MATCH_IOU`); classes not listed use :attr:`default_match_iou`."""
+    default_match_iou: float = DEFAULT_MATCH_IOU
     background_iou: float = 0.1
     """TIDE ``background_threshold``."""
     iou: Literal["bev", "3d"] = "3d"
@@ -114,8 +106,13 @@ class ErrorConfig:
 
 
 @dataclass(frozen=True, eq=False)
-class FrameInput:
-    """One frame's boxes in the LiDAR frame (gravity centre, ``x, y, z, dx, dy, dz, heading``)."""
+class FrameDetections:
+    """One frame's ground truth and detections in the LiDAR frame (gravity centre, ``x, y, z, dx, dy, dz, heading``):
+    the input of :func:`attribute_frame`.
+
+    Build it from the model's output with :meth:`from_detections`, or from KITTI label / result lines (a
+    ``--predictions`` folder) with :meth:`from_kitti`.
+    """
 
     frame_id: str
     gt_boxes: np.ndarray
@@ -127,8 +124,72 @@ class FrameInput:
     pred_scores: np.ndarray
     points: np.ndarray | None = None
     """(N, 3+) LiDAR points (for the point counts; None leaves them at -1)."""
-    density: Mapping[str, np.ndarray] | None = None
-    """Optional per-detection DADCS columns (e.g. ``dadcs_num_points``, ``dadcs_distance``, ``dadcs_density``)."""
+    dadcs_num_points: np.ndarray | None = None
+    """(K,) points inside each detection's refined box as DADCS counted them (paper eq. 8), or None."""
+    dadcs_distance: np.ndarray | None = None
+    """(K,) distance (m) of each detection's centre as DADCS used it, or None."""
+    dadcs_density: np.ndarray | None = None
+    """(K, k) density feature DADCS fed to the classifier (k = 0 with density scoring off), or None."""
+
+    @classmethod
+    def from_detections(
+        cls,
+        frame_id: str,
+        gt_boxes: np.ndarray,
+        gt_names: Sequence[str],
+        detections: Detections,
+        class_names: Sequence[str],
+        *,
+        density: DensityScores | None = None,
+        points: np.ndarray | None = None,
+    ) -> FrameDetections:
+        """One frame of the model's output (``detections`` of a single frame, names from ``class_names``).
+
+        With ``density`` (the trace's :class:`detector.stages.DensityScores`), each detection carries the DADCS
+        numbers of the RoI it was refined from (``detections.roi_index``).
+        """
+        extra: dict[str, np.ndarray] = {}
+        if density is not None:
+            roi = detections.roi_index.cpu()
+            extra = {
+                "dadcs_num_points": density.num_points.cpu()[roi].numpy(),
+                "dadcs_distance": density.distance.cpu()[roi].numpy(),
+                "dadcs_density": density.density.detach().cpu()[roi].numpy(),
+            }
+        return cls(
+            frame_id,
+            np.asarray(gt_boxes).reshape(-1, 7),
+            list(gt_names),
+            detections.boxes.detach().cpu().numpy().reshape(-1, 7),
+            detections.names(class_names),
+            detections.scores.detach().cpu().numpy().astype(np.float64),
+            points,
+            **extra,
+        )
+
+    @classmethod
+    def from_kitti(
+        cls,
+        frame_id: str,
+        gt: Sequence[KittiObject],
+        pred: Sequence[KittiObject],
+        calib: Calibration,
+        points: np.ndarray | None = None,
+        *,
+        gt_where: str | None = None,
+    ) -> FrameDetections:
+        """One frame from KITTI label lines and result lines (each with a score), converted to LiDAR boxes once,
+        here (:func:`detector.data.kitti.labels_to_lidar`; DontCare lines are dropped). ``gt_where`` names the label
+        file in warnings."""
+        g = labels_to_lidar(list(gt), calib, where=gt_where or f"labels of frame {frame_id}")
+        d = labels_to_lidar(list(pred), calib, where=f"predictions of frame {frame_id}")
+        scores = np.array([o.score for o in d.objects], np.float64)
+        return cls(frame_id, g.boxes, g.names, d.boxes, d.names, scores, points)
+
+
+#: Kept for ``workbench/viser_app.py`` (refactored on another branch) until it uses :class:`FrameDetections`; not the
+#: viewer's ``workbench.inspect.FrameInput`` (files of a frame). Remove once no caller uses it.
+FrameInput = FrameDetections
 
 
 @dataclass(frozen=True, eq=False)
@@ -156,7 +217,12 @@ class FrameErrors:
     """(K,) IoU with :attr:`error_gt` (0 without GT)."""
     pred_distance: np.ndarray
     pred_points: np.ndarray
-    density: Mapping[str, np.ndarray] = field(default_factory=dict)
+    dadcs_num_points: np.ndarray | None = None
+    """(K,) as :attr:`FrameDetections.dadcs_num_points`, rows of the kept detections (None without DADCS numbers)."""
+    dadcs_distance: np.ndarray | None = None
+    """(K,) as :attr:`FrameDetections.dadcs_distance`."""
+    dadcs_density: np.ndarray | None = None
+    """(K, k) as :attr:`FrameDetections.dadcs_density`."""
     points: np.ndarray | None = None
     unknown_classes: Mapping[str, Mapping[str, int]] = field(default_factory=dict)
     """``{"gt": {name: count}, "pred": {name: count}}``: lines of a class neither KITTI
@@ -167,12 +233,20 @@ class FrameErrors:
         """(M,) bool: Miss ground truth."""
         return self.gt_status == -1
 
-
-def _iou_matrix(a: np.ndarray, b: np.ndarray, kind: str) -> np.ndarray:
-    if len(a) == 0 or len(b) == 0:
-        return np.zeros((len(a), len(b)))
-    fn = iou_3d if kind == "3d" else iou_bev
-    return fn(torch.from_numpy(np.asarray(a, np.float64)), torch.from_numpy(np.asarray(b, np.float64))).numpy()
+    def dadcs_columns(self) -> dict[str, np.ndarray]:
+        """The DADCS numbers as table columns: ``dadcs_num_points``, ``dadcs_distance``, ``dadcs_density_<j>`` (one
+        per density feature); empty without DADCS numbers."""
+        cols: dict[str, np.ndarray] = {}
+        if self.dadcs_num_points is not None:
+            cols["dadcs_num_points"] = np.asarray(self.dadcs_num_points)
+        if self.dadcs_distance is not None:
+            cols["dadcs_distance"] = np.asarray(self.dadcs_distance)
+        if self.dadcs_density is not None:
+            feat = np.asarray(self.dadcs_density)
+            feat = feat[:, None] if feat.ndim == 1 else feat
+            for j in range(feat.shape[1]):
+                cols[f"dadcs_density_{j}"] = feat[:, j]
+        return cols
 
 
 def _points_in(points: np.ndarray | None, boxes: np.ndarray) -> np.ndarray:
@@ -197,11 +271,12 @@ def _points_in(points: np.ndarray | None, boxes: np.ndarray) -> np.ndarray:
     return out
 
 
-def attribute_frame(frame: FrameInput, config: ErrorConfig = ErrorConfig()) -> FrameErrors:
+def attribute_frame(frame: FrameDetections, config: ErrorConfig = ErrorConfig()) -> FrameErrors:
     """Classify every detection of one frame as TP / Loc / Cls / Dupe / Bkg / Both and every GT as matched / Miss.
 
-    Rules in the module docstring (EVALUATION.md §3.1 adapted). One IoU matrix, vectorised tests; only the greedy
-    matching walks the detections (in score order).
+    Rules in the module docstring (EVALUATION.md §3.1 adapted). One IoU matrix; the TPs come from
+    :func:`workbench.analysis.matching.match_frame` per class (the viewers' matcher), the error types from vectorised
+    tests on the same matrix.
     """
     gt_boxes = np.asarray(frame.gt_boxes, np.float64).reshape(-1, 7)
     gt_names = np.asarray(list(frame.gt_names), dtype=object)
@@ -217,26 +292,31 @@ def attribute_frame(frame: FrameInput, config: ErrorConfig = ErrorConfig()) -> F
     pred_scores = np.asarray(frame.pred_scores, np.float64).reshape(-1)[keep]
     if len(gt_boxes) != len(gt_names) or len(pred_boxes) != len(pred_names) or len(pred_boxes) != len(pred_scores):
         raise ValueError(f"frame {frame.frame_id}: boxes, names and scores differ in length")
-    density = {k: np.asarray(v)[keep] for k, v in (frame.density or {}).items()}
+    dadcs = {
+        key: None if (v := getattr(frame, key)) is None else np.asarray(v)[keep]
+        for key in ("dadcs_num_points", "dadcs_distance", "dadcs_density")
+    }
     k, m = len(pred_boxes), len(gt_boxes)
 
-    iou = _iou_matrix(pred_boxes, gt_boxes, config.iou)
+    iou = overlap_matrix(pred_boxes, gt_boxes, config.iou)
     same = pred_names[:, None] == gt_names[None, :] if k and m else np.zeros((k, m), bool)
     fg = np.array([config.threshold(n) for n in pred_names], np.float64)
     gt_fg = np.array([config.threshold(n) for n in gt_names], np.float64)
     same_iou = np.where(same, iou, -1.0)
 
-    # Greedy, score-ordered matching within the class (TIDE ``_run``).
+    # TPs: the one status matcher, per class, on this frame's IoU matrix.
     gt_match = np.full(m, -1, np.int64)
     status = np.full(k, -1, np.int64)
     error_gt = np.full(k, -1, np.int64)
-    order = np.argsort(-pred_scores, kind="stable")
-    if m:
-        for p in order:
-            row = np.where(gt_match < 0, same_iou[p], -1.0)
-            g = int(np.argmax(row))
-            if row[g] >= fg[p] and row[g] > 0:
-                status[p], error_gt[p], gt_match[g] = _TP, g, p
+    for c in dict.fromkeys(pred_names.tolist()):
+        pi, gi = np.flatnonzero(pred_names == c), np.flatnonzero(gt_names == c)
+        ov = iou[np.ix_(pi, gi)]
+        fm = match_frame(
+            gt_boxes[gi], pred_boxes[pi], pred_scores[pi], config.threshold(c), kind=config.iou, overlaps=ov
+        )
+        hit = fm.pred_gt >= 0
+        status[pi[hit]], error_gt[pi[hit]] = _TP, gi[fm.pred_gt[hit]]
+        gt_match[gi[fm.pred_gt[hit]]] = pi[hit]
 
     # Error types of the rest, first applicable (Loc, Cls, Dupe, Bkg, Both).
     if m:
@@ -293,26 +373,23 @@ def attribute_frame(frame: FrameInput, config: ErrorConfig = ErrorConfig()) -> F
         error_iou=np.asarray(error_iou, np.float64),
         pred_distance=np.asarray(pred_dist, np.float64),
         pred_points=_points_in(frame.points, pred_boxes),
-        density=density,
+        **dadcs,
         points=frame.points,
         unknown_classes=unknown,
     )
 
 
 def attribute_frames(
-    frames: Iterable[FrameInput],
+    frames: Iterable[FrameDetections],
     config: ErrorConfig = ErrorConfig(),
     *,
     progress: bool = False,
     total: int | None = None,
 ) -> list[FrameErrors]:
     """:func:`attribute_frame` over many frames (tqdm bar when ``progress``). Points are not kept past the counts."""
-    from tqdm.auto import tqdm
-
     out = []
     for f in tqdm(frames, desc="attribute", total=total, disable=None if progress else True, unit="frame"):
-        fe = attribute_frame(f, config)
-        out.append(FrameErrors(**{**fe.__dict__, "points": None}))
+        out.append(replace(attribute_frame(f, config), points=None))
     totals = unknown_class_counts(out)
     for key, what in (("gt", "ground truth"), ("pred", "detections")):
         warn_unknown_classes(totals[key], f"{what} of {len(out)} frames")
@@ -328,165 +405,6 @@ def unknown_class_counts(frames: Iterable[FrameErrors]) -> dict[str, dict[str, i
             for name, n in fe.unknown_classes.get(key, {}).items():
                 out[key][name] = out[key].get(name, 0) + n
     return {k: dict(sorted(v.items())) for k, v in out.items()}
-
-
-# ----------------------------------------------------------------------------------------------------------------------
-# AP and the oracle
-# ----------------------------------------------------------------------------------------------------------------------
-
-
-def average_precision(scores: np.ndarray, is_tp: np.ndarray, num_gt: int) -> float:
-    """AP (percent) of one class from per-detection TP flags (see the module docstring for the definition).
-
-    PR points are taken after each distinct score (descending); the area is
-    :func:`workbench.analysis.waymo_ap.mean_average_precision`. ``num_gt == 0``: 100 without detections, else 0.
-    """
-    s = np.asarray(scores, np.float64).reshape(-1)
-    t = np.asarray(is_tp, bool).reshape(-1)
-    if num_gt <= 0:
-        return 100.0 if len(s) == 0 else 0.0
-    if len(s) == 0:
-        return 0.0
-    order = np.argsort(-s, kind="stable")
-    s, t = s[order], t[order]
-    ctp = np.cumsum(t)
-    cfp = np.cumsum(~t)
-    last = np.r_[s[1:] != s[:-1], True]  # last detection of each distinct score
-    prec = ctp[last] / (ctp[last] + cfp[last])
-    rec = ctp[last] / num_gt
-    return 100.0 * mean_average_precision(prec, rec)
-
-
-@dataclass(frozen=True, eq=False)
-class _Flat:
-    """All frames' detections and GT concatenated, with global GT ids."""
-
-    cls: np.ndarray
-    score: np.ndarray
-    status: np.ndarray
-    gt: np.ndarray
-    """global GT id of error_gt (-1 none)."""
-    bucket: np.ndarray
-    gt_cls: np.ndarray
-    gt_bucket: np.ndarray
-    gt_evaluated: np.ndarray
-    gt_matched: np.ndarray
-    gt_miss: np.ndarray
-
-
-def _flatten(frames: Sequence[FrameErrors], config: ErrorConfig) -> _Flat:
-    def cat(xs: list[np.ndarray], dtype: type) -> np.ndarray:
-        return np.concatenate(xs).astype(dtype) if xs else np.zeros(0, dtype)
-
-    def bucket(d: np.ndarray) -> np.ndarray:
-        return np.where(d < 30.0, 0, np.where(d < 50.0, 1, 2))
-
-    offs = np.cumsum([0] + [len(f.gt_boxes) for f in frames])
-    gt_id = [np.where(f.error_gt >= 0, f.error_gt + o, -1) for f, o in zip(frames, offs[:-1], strict=True)]
-    gt_bucket = cat([bucket(f.gt_distance) for f in frames], np.int64)
-    g = cat(gt_id, np.int64)
-    own = cat([bucket(f.pred_distance) for f in frames], np.int64)
-    status = cat([f.status for f in frames], np.int64)
-    refers = (g >= 0) & np.isin(status, (_TP, _LOC, _CLS, _DUPE))
-    gt_status = cat([f.gt_status for f in frames], np.int64)
-    return _Flat(
-        cls=cat([f.pred_names for f in frames], object),
-        score=cat([f.pred_scores for f in frames], np.float64),
-        status=status,
-        gt=g,
-        bucket=np.where(refers, gt_bucket[np.maximum(g, 0)] if len(gt_bucket) else own, own),
-        gt_cls=cat([f.gt_names for f in frames], object),
-        gt_bucket=gt_bucket,
-        gt_evaluated=gt_status != -3,
-        gt_matched=gt_status >= 0,
-        gt_miss=gt_status == -1,
-    )
-
-
-def _fixed(flat: _Flat, fix: set[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Apply the oracle for the types in ``fix``: (class, score, is_tp, bucket) of the kept detections, GT kept mask."""
-    cls = flat.cls.copy()
-    keep = np.ones(len(cls), bool)
-    tp = flat.status == _TP
-    codes = {name: i + 1 for i, name in enumerate(ERROR_TYPES)}
-    for name in ("Dupe", "Bkg", "Both"):
-        if name in fix:
-            keep &= flat.status != codes[name]
-    fixable = np.zeros(len(cls), bool)
-    for name in ("Loc", "Cls"):
-        if name in fix:
-            fixable |= flat.status == codes[name]
-    if fixable.any():
-        keep &= ~fixable
-        used = flat.gt_matched.copy()
-        for p in np.flatnonzero(fixable)[np.argsort(-flat.score[fixable], kind="stable")]:
-            g = flat.gt[p]
-            if g >= 0 and not used[g]:
-                used[g] = True
-                keep[p], tp[p] = True, True
-                if flat.status[p] == _CLS:
-                    cls[p] = flat.gt_cls[g]
-    gt_keep = flat.gt_evaluated.copy()
-    if "Miss" in fix:
-        gt_keep &= ~flat.gt_miss
-    return cls[keep], flat.score[keep], tp[keep], flat.bucket[keep], gt_keep
-
-
-def delta_ap(frames: Sequence[FrameErrors], config: ErrorConfig = ErrorConfig()) -> pd.DataFrame:
-    """ΔAP per error type × class × range bucket (TIDE's oracle, each type fixed alone; ``All`` fixes all at once).
-
-    Returns a tidy table: ``category`` (a class, or ``mean`` over the classes with GT in that range), ``range``
-    (``all`` or a bucket), ``error_type`` (:data:`FIX_TYPES`), ``ap``, ``ap_fixed``, ``delta_ap``
-    (``max(ap_fixed - ap, 0)``), ``num_gt``, ``num_det`` (detections in the cell before fixing), ``num_errors``
-    (detections of that type in the cell — a Cls error counts for its predicted class and its GT's class, since the
-    fix moves it — or Miss GT; ``All``: every non-TP detection plus the Miss GT).
-    """
-    import pandas as pd
-
-    flat = _flatten(frames, config)
-    fixes = {t: ({*ERROR_TYPES, "Miss"} if t == "All" else {t}) for t in FIX_TYPES}
-    variants = {"": _fixed(flat, set())} | {t: _fixed(flat, f) for t, f in fixes.items()}
-    codes = {name: i + 1 for i, name in enumerate(ERROR_TYPES)}
-    det_gt_cls = np.where(flat.gt >= 0, flat.gt_cls[np.maximum(flat.gt, 0)] if len(flat.gt_cls) else "", "")
-    rows = []
-    for r, rname in enumerate(RANGES):
-        per_type: dict[str, list[tuple[float, float]]] = {t: [] for t in FIX_TYPES}
-        for c in config.classes:
-
-            def cell(v: tuple, c: str = c, r: int = r) -> tuple[float, int]:
-                cls, score, tp, bucket, gt_keep = v
-                sel = (cls == c) & ((bucket == r - 1) if r else True)
-                gsel = gt_keep & (flat.gt_cls == c) & ((flat.gt_bucket == r - 1) if r else True)
-                n = int(gsel.sum())
-                return average_precision(score[sel], tp[sel], n), n
-
-            base, n_gt = cell(variants[""])
-            in_cell = (flat.cls == c) & ((flat.bucket == r - 1) if r else True)
-            n_det = int(in_cell.sum())
-            g_cell = flat.gt_evaluated & (flat.gt_cls == c) & ((flat.gt_bucket == r - 1) if r else True)
-            for t in FIX_TYPES:
-                fixed, _ = cell(variants[t])
-                if t == "Miss":
-                    n_err = int((g_cell & flat.gt_miss).sum())
-                elif t == "All":
-                    n_err = int((in_cell & (flat.status != _TP)).sum() + (g_cell & flat.gt_miss).sum())
-                elif t == "Cls":  # a Cls error counts for its own class and for the class of its GT
-                    into = (det_gt_cls == c) & ((flat.bucket == r - 1) if r else True)
-                    n_err = int(((in_cell | into) & (flat.status == _CLS)).sum())
-                else:
-                    n_err = int((in_cell & (flat.status == codes[t])).sum())
-                rows.append((c, rname, t, base, fixed, max(fixed - base, 0.0), n_gt, n_det, n_err))
-                if n_gt > 0:
-                    per_type[t].append((base, fixed))
-        for t in FIX_TYPES:
-            if per_type[t]:
-                b = float(np.mean([x[0] for x in per_type[t]]))
-                f = float(np.mean([x[1] for x in per_type[t]]))
-                mine = [row for row in rows if row[1] == rname and row[2] == t and row[0] != "mean"]
-                n_gt, n_det, n_err = (int(sum(row[i] for row in mine)) for i in (6, 7, 8))
-                rows.append(("mean", rname, t, b, f, max(f - b, 0.0), n_gt, n_det, n_err))
-    columns = ["category", "range", "error_type", "ap", "ap_fixed", "delta_ap", "num_gt", "num_det", "num_errors"]
-    return pd.DataFrame(rows, columns=columns)
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -522,9 +440,9 @@ def false_positive_table(frames: Sequence[FrameErrors], config: ErrorConfig = Er
     classes), ``best_iou`` / ``gt_index`` / ``gt_category`` the GT its error type refers to (see
     :attr:`FrameErrors.error_gt`; -1 / empty without GT), ``distance`` the box centre's range (m), ``num_points`` the
     LiDAR points inside the box (-1 without points), ``possibly_unlabelled`` the rule of :class:`ErrorConfig`, the box
-    in LiDAR coordinates; plus every DADCS column the frames carry (NaN where a frame has none).
+    in LiDAR coordinates; plus the DADCS columns the frames carry (:meth:`FrameErrors.dadcs_columns`; NaN where a
+    frame has none).
     """
-    import pandas as pd
 
     parts = []
     for f in frames:
@@ -551,9 +469,8 @@ def false_positive_table(frames: Sequence[FrameErrors], config: ErrorConfig = Er
         }
         for j, name in enumerate(("x", "y", "z", "dx", "dy", "dz", "heading")):
             cols[name] = f.pred_boxes[fp, j]
-        for key, values in f.density.items():
-            v = np.asarray(values, np.float64)
-            cols[key] = v[fp] if v.ndim == 1 else [tuple(x) for x in v[fp]]
+        for key, values in f.dadcs_columns().items():
+            cols[key] = np.asarray(values, np.float64)[fp]
         parts.append(pd.DataFrame(cols))
     if not parts:
         return pd.DataFrame({c: pd.Series(dtype=object) for c in FP_COLUMNS})
@@ -563,8 +480,6 @@ def false_positive_table(frames: Sequence[FrameErrors], config: ErrorConfig = Er
 
 def miss_table(frames: Sequence[FrameErrors]) -> pd.DataFrame:
     """One row per Miss: ``frame``, ``gt_index``, ``category``, ``distance``, ``num_points``."""
-    import pandas as pd
-
     rows = [
         (f.frame_id, int(i), str(f.gt_names[i]), float(f.gt_distance[i]), int(f.gt_points[i]))
         for f in frames
@@ -575,8 +490,6 @@ def miss_table(frames: Sequence[FrameErrors]) -> pd.DataFrame:
 
 def error_counts(frames: Sequence[FrameErrors], config: ErrorConfig = ErrorConfig()) -> pd.DataFrame:
     """Counts per class × status: ``category``, then one column per :data:`STATUSES` entry and ``Miss``."""
-    import pandas as pd
-
     rows = []
     for c in config.classes:
         row: dict[str, object] = {"category": c}
