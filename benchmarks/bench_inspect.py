@@ -21,8 +21,8 @@ import torch
 
 from detector.data.io import read_points
 from detector.model import load_model
-from workbench.inspect import DEMO_CHECKPOINT
 from workbench.rerun_log import default_blueprint, log_static, log_trace
+from workbench.session import DEMO_CHECKPOINT
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_FRAME = REPO / "assets" / "kitti_sim" / "training" / "velodyne" / "000000.bin"

@@ -14,7 +14,8 @@ from detector.boxes import count_points_in_boxes, iou_3d
 from detector.checkpoint import load_checkpoint
 from detector.config import preset
 from detector.data.kitti import KittiDataset
-from workbench.inspect import DEMO_MODELS, MATCH_IOU
+from workbench.analysis.matching import MATCH_IOU
+from workbench.session import DEMO_MODELS
 
 REPO = Path(__file__).resolve().parents[1]
 MODELS = REPO / "assets" / "models"
@@ -56,7 +57,7 @@ def test_demo_models_find_the_well_observed_objects(name: str) -> None:
         boxes = torch.from_numpy(gt.boxes).float()
         seen = count_points_in_boxes(torch.from_numpy(frame.points[:, :3]).float(), boxes) >= 50
         det = model.detect(frame.points).detections
-        names = [model.cfg.class_names[int(k) - 1] for k in det.labels]
+        names = det.names(model.cfg.class_names)
         for cls, thr in MATCH_IOU.items():
             g = [i for i, n in enumerate(gt.names) if n == cls and seen[i]]
             d = [i for i, n in enumerate(names) if n == cls]

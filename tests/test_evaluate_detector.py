@@ -12,7 +12,7 @@ import pandas as pd
 import pytest
 import torch
 
-import workbench.inspect
+import workbench.session
 from detector.checkpoint import save_checkpoint
 from detector.model import PopRcnn
 from workbench.evaluate import main as evaluate_main
@@ -64,7 +64,7 @@ def test_evaluate_without_any_source_says_what_to_give(
     setup: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     root, _ = setup
-    monkeypatch.setattr(workbench.inspect, "DEMO_CHECKPOINT", tmp_path / "no_demo_model.safetensors")
+    monkeypatch.setattr(workbench.session, "DEMO_CHECKPOINT", tmp_path / "no_demo_model.safetensors")
     assert evaluate_main(["--data", str(root), "--out", str(tmp_path / "o")]) == 2
     assert "give --predictions, --checkpoint or --preset" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
@@ -74,7 +74,7 @@ def test_evaluate_defaults_to_the_demo_model(
     setup: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     root, ckpt = setup
-    monkeypatch.setattr(workbench.inspect, "DEMO_CHECKPOINT", ckpt)
+    monkeypatch.setattr(workbench.session, "DEMO_CHECKPOINT", ckpt)
     explicit, default = tmp_path / "explicit", tmp_path / "default"
     args = ["--data", str(root), "--quiet", "--no-figures", "--frames-limit", "2"]
     assert evaluate_main([*args, "--checkpoint", str(ckpt), "--out", str(explicit)]) == 0

@@ -22,7 +22,7 @@ from detector.config import NmsConfig, preset
 from detector.data import io
 from detector.model import PopRcnn
 from workbench.inspect import main as inspect_main
-from workbench.inspect import vulkan_available
+from workbench.process import vulkan_available
 from workbench.rerun_log import ENTITY_PATHS, log_static, log_trace
 from workbench.rrd import entity_instance_counts
 
@@ -276,7 +276,7 @@ def test_grid_points_coloured_by_level(tmp_path: Path, checkpoint: Path, scene) 
     from rerun.chunk import RrdReader
 
     from detector.checkpoint import load_checkpoint
-    from workbench.rerun_log import LEVEL_COLORS
+    from workbench.scene import LEVEL_COLORS
 
     model = load_checkpoint(checkpoint)
     tr = model.detect(scene[0], trace=True).trace
@@ -297,7 +297,7 @@ def test_grid_points_coloured_by_level(tmp_path: Path, checkpoint: Path, scene) 
 
 
 def test_load_demo_model(tmp_path: Path, checkpoint: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import workbench.inspect as wi
+    import workbench.session as wi
 
     with pytest.raises(ValueError, match="no demo model 'nope'"):
         wi.load_demo_model("nope")
@@ -378,7 +378,7 @@ def test_rois_that_no_frame_can_have_are_refused(
 def test_arguments_checked_before_any_work(
     tmp_path: Path, kitti_frame: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import workbench.inspect as wi
+    import workbench.session as wi
 
     def no_model(*_a, **_k):
         raise AssertionError("the model was loaded before the arguments were checked")

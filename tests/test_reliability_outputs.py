@@ -26,6 +26,7 @@ import pytest
 import torch
 
 from detector.cli import run_guarded
+from detector.stages import Detections
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_eval_cli import make_dataset, write_perfect_predictions
@@ -103,10 +104,11 @@ class FakeDetector:
         self.calls += 1
         if self.calls == self.interrupt_at:
             raise KeyboardInterrupt
-        det = types.SimpleNamespace(
+        det = Detections(
             boxes=torch.tensor([[10.0, 0.0, -1.0, 3.9, 1.6, 1.5, 0.0]]),
             scores=torch.tensor([0.9]),
             labels=torch.tensor([1]),
+            batch_index=torch.tensor([0]),
             roi_index=torch.tensor([0]),
         )
         dens = types.SimpleNamespace(
@@ -116,9 +118,9 @@ class FakeDetector:
 
 
 def use_fake_detector(monkeypatch: pytest.MonkeyPatch, model: FakeDetector) -> None:
-    import workbench.inspect
+    import workbench.session
 
-    monkeypatch.setattr(workbench.inspect, "resolve_model", lambda *a, **k: (model, None))
+    monkeypatch.setattr(workbench.session, "resolve_model", lambda *a, **k: (model, None))
 
 
 def disk_full_on(monkeypatch: pytest.MonkeyPatch, name: str) -> None:
@@ -304,8 +306,9 @@ _SIGTERM_SCRIPT = textwrap.dedent(
     import sys, time, types
     from pathlib import Path
     import torch
-    import workbench.inspect
+    import workbench.session
     from detector.config import DataConfig
+    from detector.stages import Detections
 
     marker = Path(sys.argv[1])
 
@@ -318,12 +321,11 @@ _SIGTERM_SCRIPT = textwrap.dedent(
             if Slow.calls == 2:  # inside the second frame: the first prediction file is written
                 marker.write_text("in frame 2")
                 time.sleep(600)
-            det = types.SimpleNamespace(
-                boxes=torch.zeros(0, 7), scores=torch.zeros(0), labels=torch.zeros(0, dtype=torch.long)
-            )
+            empty = torch.zeros(0, dtype=torch.long)
+            det = Detections(torch.zeros(0, 7), torch.zeros(0), empty, empty, empty)
             return types.SimpleNamespace(detections=det, trace=None)
 
-    workbench.inspect.resolve_model = lambda *a, **k: (Slow(), None)
+    workbench.session.resolve_model = lambda *a, **k: (Slow(), None)
     from workbench.evaluate import main
     sys.exit(main(sys.argv[2:]))
     """

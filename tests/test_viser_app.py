@@ -38,7 +38,7 @@ def kitti_root(tmp_path_factory: pytest.TempPathFactory, sim_frame) -> Path:
 @pytest.fixture(scope="module")
 def view_frame(tiny_model, kitti_root: Path, sim_frame) -> ViewFrame:
     """The simulated frame through the tiny model, with ground truth and TP/FP status."""
-    from workbench.inspect import frame_labels, resolve_frames
+    from workbench.session import frame_labels, resolve_frames
 
     fr = resolve_frames(
         str(kitti_root / "training" / "velodyne" / f"{sim_frame.frame_id}.bin"),
@@ -248,7 +248,7 @@ def test_serve_cli_runs_and_stops(tmp_path: Path, tiny_model, kitti_root: Path, 
 
 def test_fp_table_from_predictions(tmp_path: Path, kitti_root: Path, sim_frame) -> None:
     from detector.data.kitti import KittiDataset
-    from workbench.inspect import resolve_frames
+    from workbench.session import resolve_frames
     from workbench.viser_app import fp_table_from_predictions
 
     frame = KittiDataset(kitti_root, split="all", part="training").frame(sim_frame.frame_id)

@@ -28,7 +28,9 @@ rank predicts its share of the frames and rank 0 scores the whole split.
 
 from __future__ import annotations
 
+import io
 import math
+import os
 import sys
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -37,6 +39,7 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import torch
+from tqdm.auto import tqdm
 
 from detector.boxes import boxes_lidar_to_camera, corners
 from detector.cli import (
@@ -49,16 +52,29 @@ from detector.cli import (
     run_guarded,
     staged_output,
 )
-from detector.data.fov import model_points
 from detector.data.io import Calibration, KittiObject, LabelError, atomic_write, read_label, write_label
 from detector.data.kitti import KittiDataset, KittiFrame
+from workbench.analysis.breakdown import (
+    kitti_summary_table,
+    metrics_table,
+    recall_by_points,
+    table_i,
+    table_kitti_val,
+    table_range,
+    to_markdown,
+    unknown_classes_note,
+    waymo_summary_table,
+    write_metrics_csv,
+)
+from workbench.analysis.kitti_ap import KittiResult, evaluate_kitti
 from workbench.analysis.matching import EvalInputs, FrameRecord, build_inputs
+from workbench.analysis.paper import published_table
+from workbench.analysis.plots import plot_ap_vs_range, plot_pr_curves, plot_recall_vs_points
+from workbench.analysis.waymo_ap import WaymoResult, evaluate_waymo
+from workbench.session import DetectedFrame, detect_points, open_model
 
 if TYPE_CHECKING:
     import pandas as pd
-
-    from workbench.analysis.kitti_ap import KittiResult
-    from workbench.analysis.waymo_ap import WaymoResult
 
 __all__ = [
     "DEFAULT_IMAGE_SIZE",
@@ -67,6 +83,7 @@ __all__ = [
     "Predictor",
     "add_data_arguments",
     "detections_to_kitti",
+    "detector_predictor",
     "evaluate_split",
     "load_predictions",
     "main",
@@ -237,8 +254,6 @@ def predict_split(
     ``predict`` takes a :class:`detector.data.kitti.KittiFrame` and returns result lines, e.g. built with
     :func:`detections_to_kitti` from the detector's LiDAR boxes. Every line must carry a score.
     """
-    from tqdm.auto import tqdm
-
     out = {}
     for frame_id in tqdm(ids, desc="predict", disable=None if progress else True, unit="frame"):
         objs = list(predict(dataset.frame(frame_id)))
@@ -248,6 +263,32 @@ def predict_split(
             write_label(Path(out_dir) / f"{frame_id}.txt", objs)
         out[frame_id] = objs
     return out
+
+
+NO_MODEL = "give --predictions, --checkpoint or --preset (there is no demo model in assets/models yet)"
+"""The error of a scoring tool asked to run the detector when there are no weights to run (no demo model yet)."""
+
+
+def detector_predictor(
+    model: Any, *, trace: bool = False, on_detect: Callable[[DetectedFrame], None] | None = None
+) -> Predictor:
+    """A :data:`Predictor` that runs ``model`` on a frame (:func:`workbench.session.detect_points`: the camera-FOV crop
+    of its data config, class names) and writes its detections as KITTI result lines (:func:`detections_to_kitti`).
+
+    ``on_detect`` sees each frame's :class:`~workbench.session.DetectedFrame` (named by its frame id; with its trace
+    when ``trace``), e.g. to keep the DADCS numbers of every line.
+    """
+
+    def predict(frame: KittiFrame) -> list[KittiObject]:
+        if frame.calib is None:
+            raise LabelError(f"frame {frame.frame_id}: no calibration file; predictions need one for the 2D box")
+        d = detect_points(model, frame.points, frame.calib, frame.files.points, trace=trace, name=frame.frame_id)
+        if on_detect is not None:
+            on_detect(d)
+        det = d.detections
+        return detections_to_kitti(det.boxes.cpu().numpy(), det.scores.cpu().numpy(), d.names, frame.calib)
+
+    return predict
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -288,10 +329,6 @@ def evaluate_split(
     info: dict[str, Any] | None = None,
 ) -> Evaluation:
     """Load ground truth and points of the frames, then compute every KITTI and Waymo-style cell."""
-    from workbench.analysis.breakdown import metrics_table
-    from workbench.analysis.kitti_ap import evaluate_kitti
-    from workbench.analysis.waymo_ap import evaluate_waymo
-
     inputs = build_inputs(_records(dataset, ids, predictions), progress=progress, total=len(ids))
     kitti = evaluate_kitti(inputs, metrics=("bbox", "bev", "3d"), progress=progress)
     waymo = evaluate_waymo(inputs, range_mode=range_mode, progress=progress)
@@ -315,17 +352,6 @@ _NOTE = (
 
 def _report(ev: Evaluation, figures: Sequence[str] = tuple(FIGURES)) -> str:
     """``report.md``; ``figures``: the PNG names (of :data:`FIGURES`) written beside it, the only ones it embeds."""
-    from workbench.analysis.breakdown import (
-        kitti_summary_table,
-        table_i,
-        table_kitti_val,
-        table_range,
-        to_markdown,
-        unknown_classes_note,
-        waymo_summary_table,
-    )
-    from workbench.analysis.paper import published_table
-
     info = ev.info
     ours = ev.table
     pub = published_table()
@@ -400,15 +426,8 @@ def _report(ev: Evaluation, figures: Sequence[str] = tuple(FIGURES)) -> str:
 
 def _render(ev: Evaluation, figures: bool) -> dict[str, bytes]:
     """Every output file in memory: ``report.md`` and the PNGs (``metrics.csv`` is written by its own writer)."""
-    import io
-
-    from workbench.analysis.breakdown import recall_by_points
-    from workbench.analysis.paper import published_table
-
     pngs: dict[str, bytes] = {}
     if figures:
-        from workbench.analysis.plots import plot_ap_vs_range, plot_pr_curves, plot_recall_vs_points
-
         for name, fig in (
             ("ap_vs_range.png", plot_ap_vs_range(ev.table, published_table())),
             ("pr_curves.png", plot_pr_curves(ev.kitti, ev.waymo)),
@@ -422,8 +441,6 @@ def _render(ev: Evaluation, figures: bool) -> dict[str, bytes]:
 
 def _write_files(ev: Evaluation, folder: Path, *, figures: bool) -> list[str]:
     """Render everything in memory, then write ``metrics.csv``, ``report.md`` and the PNGs into ``folder``."""
-    from workbench.analysis.breakdown import write_metrics_csv
-
     files = _render(ev, figures)
     write_metrics_csv(ev.table, folder / "metrics.csv")
     for name, data in files.items():
@@ -561,8 +578,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _world() -> tuple[int, int]:
     """``(world size, rank)`` of a ``torchrun`` launch; ``(1, 0)`` otherwise."""
-    import os
-
     return int(os.environ.get("WORLD_SIZE", "1")), int(os.environ.get("RANK", "0"))
 
 
@@ -573,12 +588,6 @@ def _run_detector(args: Any, dataset: KittiDataset, ids: Sequence[str], pred_dir
     ``pred_dir`` (its staging folder, sent to the other ranks, which pass None), and rank 0 scores once all ranks are
     done (gloo barrier; the result files are the gathered output).
     """
-    import torch
-
-    from workbench.inspect import DEMO_CHECKPOINT, resolve_model
-
-    if args.checkpoint is None and args.preset is None and not DEMO_CHECKPOINT.is_file():
-        raise UsageError("give --predictions, --checkpoint or --preset (there is no demo model in assets/models yet)")
     world, rank = _world()
     if world > 1:
         if not torch.distributed.is_initialized():
@@ -587,18 +596,16 @@ def _run_detector(args: Any, dataset: KittiDataset, ids: Sequence[str], pred_dir
         torch.distributed.broadcast_object_list(shared, src=0)
         pred_dir = Path(shared[0])
     assert pred_dir is not None
-    model, warning = resolve_model(args.checkpoint, args.preset, args.device, args.openpcdet_cfg, args.cfg_root)
-    if warning and rank == 0:
-        print(f"{PROG}: warning: {warning}", file=sys.stderr)
-    names = model.cfg.class_names
-
-    def predict(frame: Any) -> list[KittiObject]:
-        if frame.calib is None:
-            raise LabelError(f"frame {frame.frame_id}: no calibration file; predictions need one for the 2D box")
-        det = model.detect(model_points(frame.points, frame.calib, frame.files.points, model.cfg.data)[0]).detections
-        labels = [names[int(k) - 1] for k in det.labels.tolist()]
-        return detections_to_kitti(det.boxes.cpu().numpy(), det.scores.cpu().numpy(), labels, frame.calib)
-
+    model = open_model(
+        args.checkpoint,
+        args.preset,
+        device=args.device,
+        openpcdet_cfg=args.openpcdet_cfg,
+        cfg_root=args.cfg_root,
+        warn_prefix=f"{PROG}: warning: " if rank == 0 else "",
+        no_demo=NO_MODEL,
+    )
+    predict = detector_predictor(model)
     predict_split(dataset, list(ids)[rank::world], predict, out_dir=pred_dir, progress=not args.quiet and rank == 0)
     if world > 1:
         torch.distributed.barrier()

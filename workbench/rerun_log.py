@@ -21,6 +21,9 @@ Entity paths (stable; ARCHITECTURE.md §4, checked by the tests):
 ``summary``                markdown summary of the frame
 =========================  =====================================================================================
 
+What is drawn (colours, sizes, labels) is decided once, viewer-neutrally, by :class:`workbench.scene.FrameView`; this
+module only turns its layers into Rerun archetypes: :func:`log_view` logs a whole view through the small ``log_*``
+functions (points, boxes, images, DADCS table, stats, summary), :func:`log_trace` builds the view of a trace first.
 All logging goes through an explicit ``rerun.RecordingStream`` (never the global one); one batched ``Boxes3D`` per set;
 frames sit on the ``frame`` sequence timeline. Rerun is imported lazily, inside these functions.
 """
@@ -28,7 +31,6 @@ frames sit on the ``frame`` sequence timeline. Rerun is imported lazily, inside 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import TYPE_CHECKING, Literal
 
 import numpy as np
@@ -36,6 +38,21 @@ import torch
 
 from detector.boxes import boxes_to_rerun
 from detector.stages import Trace
+from workbench.scene import (
+    CLASS_COLORS,
+    LEVEL_COLORS,
+    STATUS_COLORS,
+    BoxLayer,
+    FrameView,
+    ImageLayer,
+    PointLayer,
+    bev_image,
+    class_color,
+    colormap,
+    pca_rgb,
+    select_rois,
+)
+from workbench.session import FrameLabels
 
 if TYPE_CHECKING:
     import rerun as rr
@@ -44,27 +61,25 @@ if TYPE_CHECKING:
 __all__ = [
     "CLASS_COLORS",
     "ENTITY_PATHS",
+    "LEVEL_COLORS",
+    "STATUS_COLORS",
     "FrameLabels",
     "bev_image",
     "boxes3d",
     "colormap",
     "default_blueprint",
+    "log_boxes",
+    "log_dadcs",
+    "log_image",
+    "log_points",
     "log_static",
+    "log_stats",
+    "log_summary",
     "log_trace",
+    "log_view",
     "pca_rgb",
     "select_rois",
 ]
-
-CLASS_COLORS = {
-    "Car": (255, 158, 0),
-    "Pedestrian": (0, 180, 255),
-    "Cyclist": (220, 40, 220),
-    "Van": (160, 120, 60),
-    "Truck": (120, 90, 40),
-}
-STATUS_COLORS = {"tp": (40, 220, 70), "fp": (240, 40, 40), "fn": (255, 200, 0)}
-LEVEL_COLORS = ((230, 25, 75), (60, 180, 75), (0, 130, 200), (245, 130, 48), (145, 30, 180))
-SPARSE_NAMES = {"x_conv1": "1x", "x_conv2": "2x", "x_conv3": "4x", "x_conv4": "8x"}
 
 #: Paths always logged for a frame (grid/fused levels and label-dependent sets come on top).
 ENTITY_PATHS = (
@@ -83,90 +98,12 @@ ENTITY_PATHS = (
 )
 
 
-@dataclass(frozen=True)
-class FrameLabels:
-    """Ground truth of one frame in the LiDAR frame, with the match of the detections to it."""
-
-    boxes: np.ndarray
-    """(M, 7) ground-truth boxes."""
-    names: tuple[str, ...]
-    """Class name of each box."""
-    pred_status: np.ndarray | None = None
-    """(K,) per detection: index of its matched GT, -1 for a false positive."""
-    gt_status: np.ndarray | None = None
-    """(M,) per GT: index of its matched detection, -1 for a miss; -2 for GT of classes the model does not detect."""
-
-
-def colormap(values: np.ndarray, name: str = "turbo", lo: float | None = None, hi: float | None = None) -> np.ndarray:
-    """Values -> (N, 3) uint8 colours of a matplotlib colormap over [lo, hi] (default: the values' range)."""
-    from matplotlib import colormaps
-
-    v = np.asarray(values, dtype=np.float64)
-    if v.size == 0:
-        return np.zeros((0, 3), np.uint8)
-    lo = float(np.nanmin(v)) if lo is None else lo
-    hi = float(np.nanmax(v)) if hi is None else hi
-    t = np.clip((v - lo) / (hi - lo), 0, 1) if hi > lo else np.zeros_like(v)
-    return (colormaps[name](t)[..., :3] * 255).astype(np.uint8)
-
-
-def pca_rgb(features: torch.Tensor | np.ndarray) -> np.ndarray:
-    """(N, C) features -> (N, 3) uint8 colours: the first three principal components, each stretched to [0, 255]."""
-    f = torch.as_tensor(features).detach().float().cpu()
-    n = f.shape[0]
-    if n == 0:
-        return np.zeros((0, 3), np.uint8)
-    f = f - f.mean(dim=0, keepdim=True)
-    q = min(3, f.shape[1], n)
-    if q == 0 or float(f.abs().max()) == 0.0:
-        return np.full((n, 3), 128, np.uint8)
-    _, _, v = torch.linalg.svd(
-        f if n <= 20000 else f[torch.randperm(n, generator=torch.Generator().manual_seed(0))[:20000]],
-        full_matrices=False,
-    )
-    proj = f @ v[:q].T
-    lo = torch.quantile(proj, 0.02, dim=0) if n > 1 else proj.min(dim=0).values
-    hi = torch.quantile(proj, 0.98, dim=0) if n > 1 else proj.max(dim=0).values
-    rgb = ((proj - lo) / (hi - lo).clamp_min(1e-9)).clamp(0, 1)
-    out = np.full((n, 3), 128, np.uint8)
-    out[:, :q] = (rgb.numpy() * 255).astype(np.uint8)
-    return out
-
-
-def bev_image(map_hw: np.ndarray) -> np.ndarray:
-    """(H=y, W=x, ...) map -> image with x forward pointing up and +y (left) to the left."""
-    return np.ascontiguousarray(np.swapaxes(map_hw, 0, 1)[::-1, ::-1])
-
-
-def select_rois(trace: Trace, rois: str | Sequence[int] = "top-5") -> np.ndarray:
-    """Rows of the grid pyramid to show: ``all``, ``top-K`` (the RoIs of the K best final detections; if none, the K
-    best-scoring RoIs), or explicit row ids."""
-    n = trace.grid.rois.shape[0]
-    if isinstance(rois, str):
-        if rois == "all":
-            return np.arange(n)
-        if rois.startswith("top-"):
-            k = int(rois[4:])
-            det_rows = trace.detections.roi_index.cpu().numpy()[:k]
-            if det_rows.size:
-                return det_rows
-            return np.argsort(-trace.density.scores.cpu().numpy(), kind="stable")[:k]
-        raise ValueError(f"rois must be 'all', 'top-K' or a list of ids, got {rois!r}")
-    ids = np.asarray(list(rois), dtype=np.int64)
-    if ids.size and (ids.min() < 0 or ids.max() >= n):
-        raise ValueError(f"RoI ids must lie in [0, {n}), got {ids.tolist()}")
-    return ids
-
-
 def log_static(rec: rr.RecordingStream, class_names: Sequence[str]) -> None:
     """Coordinate convention and class annotation context, once per recording."""
-    import rerun as rr
+    import rerun as rr  # optional heavy dependency of the Rerun adapter
 
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-    infos = [
-        rr.AnnotationInfo(id=i + 1, label=name, color=CLASS_COLORS.get(name, (200, 200, 200)))
-        for i, name in enumerate(class_names)
-    ]
+    infos = [rr.AnnotationInfo(id=i + 1, label=name, color=class_color(name)) for i, name in enumerate(class_names)]
     rec.log("world", rr.AnnotationContext(infos), static=True)
 
 
@@ -180,7 +117,7 @@ def boxes3d(
     show_labels: bool | None = None,
 ) -> rr.Boxes3D:
     """One batched Rerun ``Boxes3D`` (major wireframe) of (N, 7) boxes, via :func:`detector.boxes.boxes_to_rerun`."""
-    import rerun as rr
+    import rerun as rr  # optional heavy dependency of the Rerun adapter
 
     b = torch.as_tensor(np.asarray(boxes) if not isinstance(boxes, torch.Tensor) else boxes).reshape(-1, 7)
     centers, half, quat = boxes_to_rerun(b)
@@ -197,6 +134,117 @@ def boxes3d(
     )
 
 
+def log_points(rec: rr.RecordingStream, layer: PointLayer, root: str = "world") -> int:
+    """``root/<layer>`` as ``Points3D`` (radius = half the layer's point size); returns the points logged."""
+    import rerun as rr  # optional heavy dependency of the Rerun adapter
+
+    rec.log(f"{root}/{layer.name}", rr.Points3D(layer.positions, colors=layer.colors, radii=layer.size / 2))
+    return len(layer)
+
+
+def log_boxes(rec: rr.RecordingStream, layer: BoxLayer, root: str = "world") -> int:
+    """``root/<layer>`` as one batched ``Boxes3D``; returns the boxes logged."""
+    rec.log(
+        f"{root}/{layer.name}",
+        boxes3d(
+            layer.boxes,
+            labels=layer.labels,
+            class_ids=layer.class_ids,
+            colors=layer.colors,
+            radius=layer.width,
+            show_labels=layer.show_labels if layer.labels is not None else None,
+        ),
+    )
+    return len(layer)
+
+
+def log_image(rec: rr.RecordingStream, layer: ImageLayer) -> int:
+    """``<layer>`` (``bev/...``) as an ``Image``; returns 1."""
+    import rerun as rr  # optional heavy dependency of the Rerun adapter
+
+    rec.log(layer.name, rr.Image(layer.image))
+    return 1
+
+
+def _markdown(rec: rr.RecordingStream, path: str, lines: Sequence[str]) -> int:
+    import rerun as rr  # optional heavy dependency of the Rerun adapter
+
+    rec.log(path, rr.TextDocument("\n".join(lines), media_type=rr.MediaType.MARKDOWN))
+    return 1
+
+
+def log_dadcs(rec: rr.RecordingStream, view: FrameView) -> int:
+    """``dadcs``: a markdown table of every shown detection's points inside, distance, density feature, score."""
+    n = view.numbers
+    table = [
+        "| # | class | score | points in box | distance (m) | density feature | RoI |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for i, (name, s, c, d, f, r) in enumerate(
+        zip(n.names, n.scores, n.num_points, n.distance, n.density, n.roi_rows, strict=True)
+    ):
+        fstr = ", ".join(f"{v:.2f}" for v in np.atleast_1d(f)) if np.size(f) else "-"
+        table.append(f"| {i} | {name} | {s:.3f} | {int(c)} | {d:.1f} | {fstr} | {int(r)} |")
+    return _markdown(rec, "dadcs", table)
+
+
+def log_stats(rec: rr.RecordingStream, view: FrameView) -> None:
+    """``stats/time/<stage>`` (seconds) and ``stats/count/<what>`` as scalars."""
+    import rerun as rr  # optional heavy dependency of the Rerun adapter
+
+    for stage, sec in view.timings.items():
+        rec.log(f"stats/time/{stage}", rr.Scalars(sec))
+    counts = (
+        ("points", view.num_points),
+        ("voxels", len(view.voxels)),
+        ("proposals", len(view.proposals)),
+        ("detections", len(view.detections)),
+    )
+    for what, k in counts:
+        rec.log(f"stats/count/{what}", rr.Scalars(k))
+
+
+def log_summary(rec: rr.RecordingStream, view: FrameView, *, frame: int = 0, score_thresh: float = 0.0) -> int:
+    """``summary``: a markdown summary of the frame (counts, RoIs shown, match to the labels, stage times, legend)."""
+    lo, hi = view.rpn_range
+    lines = [
+        f"# {view.title or 'Frame'} (frame {frame})",
+        "",
+        f"- points: **{view.num_points:,}**, non-empty voxels: **{len(view.voxels):,}**",
+        "- active sites: " + ", ".join(f"{ly.name.split('/')[1]} {len(ly):,}" for ly in view.sparse),
+        f"- proposals: **{len(view.proposals)}**, detections: **{len(view.detections)}**"
+        + (f" (score ≥ {score_thresh:.2f})" if score_thresh > 0 else ""),
+        f"- RoIs shown in the grid pyramid: {', '.join(str(int(i)) for i in view.roi_rows) or 'none'}",
+        f"- RPN heat map scaled from its minimum to its maximum score, [{lo:.3f}, {hi:.3f}]",
+    ]
+    status = view.status_layers()
+    if status is not None and view.gt is not None:
+        tp, fp, fn = status
+        lines.append(f"- vs ground truth ({len(view.gt)} boxes): TP {len(tp)}, FP {len(fp)}, FN {len(fn)}")
+    lines.append("- colours: " + ", ".join(f"{k} `#{r:02x}{g:02x}{b:02x}`" for k, (r, g, b) in view.legend.items()))
+    lines += ["", "| stage | time (s) |", "|---|---|"]
+    lines += [f"| {s} | {t:.3f} |" for s, t in view.timings.items()]
+    lines.append(f"| **total** | **{sum(view.timings.values()):.3f}** |")
+    return _markdown(rec, "summary", lines)
+
+
+def log_view(rec: rr.RecordingStream, view: FrameView, *, frame: int = 0, score_thresh: float = 0.0) -> dict[str, int]:
+    """Log every layer of ``view`` at ``frame`` on the ``frame`` timeline (3D layers under ``world/``).
+
+    Returns:
+        Instances logged per entity path (points/boxes per set, 1 per image or document): what a read-back of the
+        recording with :func:`workbench.rrd.entity_instance_counts` must find.
+    """
+    rec.set_time("frame", sequence=frame)
+    counts = {f"world/{ly.name}": log_points(rec, ly) for ly in view.point_layers()}
+    counts.update({f"world/{ly.name}": log_boxes(rec, ly) for ly in view.box_layers()})
+    counts.update({ly.name: log_image(rec, ly) for ly in (view.bev_features, view.rpn_scores)})
+    counts["dadcs"] = log_dadcs(rec, view)
+    log_stats(rec, view)
+    counts["summary"] = log_summary(rec, view, frame=frame, score_thresh=score_thresh)
+    return counts
+
+
 def log_trace(
     rec: rr.RecordingStream,
     trace: Trace,
@@ -211,182 +259,25 @@ def log_trace(
     score_thresh: float = 0.0,
     title: str = "",
 ) -> dict[str, int]:
-    """Log one frame (batch element 0 of ``trace``) at ``frame`` on the ``frame`` timeline.
-
-    Returns:
-        Instances logged per entity path (points/boxes per set, 1 per image or document): what a read-back of the
-        recording with :func:`workbench.rrd.entity_instance_counts` must find.
-    """
-    import rerun as rr
-
-    counts: dict[str, int] = {}
-    rec.set_time("frame", sequence=frame)
-
-    def log(path: str, archetype: object, n: int) -> None:
-        rec.log(path, archetype)
-        counts[path] = n
-
-    # -- points
-    pts = trace.points.frame_points(0).detach().cpu().numpy()
-    if color_points_by == "height":
-        colors = colormap(pts[:, 2], "viridis", -2.5, 1.5)
-    else:
-        inten = pts[:, 3] if pts.shape[1] > 3 else np.zeros(len(pts))
-        hi = float(np.percentile(inten, 98)) if len(inten) else 1.0
-        colors = colormap(inten, "plasma", 0.0, max(hi, 1e-3))  # stretched: most LiDAR returns are dark
-    log("world/points", rr.Points3D(pts[:, :3], colors=colors, radii=0.03), len(pts))
-
-    # -- voxels
-    vx = trace.voxels
-    sel = vx.coords[:, 0] == 0
-    centres = vx.centers()[sel].cpu().numpy()
-    npv = vx.num_points[sel].cpu().numpy()
-    log(
-        "world/voxels",
-        rr.Points3D(centres, colors=colormap(npv, "viridis", 1, 5), radii=vx.voxel_size[0] / 2),
-        len(centres),
+    """Log one frame (batch element 0 of ``trace``): :meth:`FrameView.from_trace`, then :func:`log_view`."""
+    view = FrameView.from_trace(
+        trace,
+        labels,
+        class_names,
+        rois=rois,
+        color_points_by=color_points_by,
+        color_sparse_by=color_sparse_by,
+        color_grid_by=color_grid_by,
+        score_thresh=score_thresh,
+        title=title,
     )
-
-    # -- sparse levels
-    for name, short in SPARSE_NAMES.items():
-        st = trace.sparse.levels[name]
-        m = st.indices[:, 0] == 0
-        xyz = trace.sparse.centers(name)[m].detach().cpu().numpy()
-        feats = st.features[m].detach()
-        col = pca_rgb(feats) if color_sparse_by == "pca" else colormap(feats.norm(dim=1).cpu().numpy())
-        radius = trace.sparse.voxel_size[0] * trace.sparse.strides[name] / 2
-        log(f"world/sparse/{short}", rr.Points3D(xyz, colors=col, radii=radius), len(xyz))
-
-    # -- BEV images
-    bev = trace.bev.features[0].detach().float().cpu()  # (C, H, W)
-    c, h, w = bev.shape
-    rgb = pca_rgb(bev.reshape(c, -1).T).reshape(h, w, 3)
-    log("bev/features", rr.Image(bev_image(rgb)), 1)
-    score = trace.proposals.score_map[0].detach().cpu().numpy()
-    score_max = float(score.max()) if score.size else 0.0
-    score_min = float(score.min()) if score.size else 0.0
-    heat = colormap(score, "magma", score_min, max(score_max, score_min + 1e-6)).reshape(h, w, 3)  # [min, max]
-    log("bev/rpn_scores", rr.Image(bev_image(heat)), 1)
-
-    # -- proposals
-    pm = trace.proposals.mask[0]
-    prop = trace.proposals.rois[0][pm].detach()
-    pscore = torch.sigmoid(trace.proposals.roi_scores[0][pm]).detach().cpu().numpy()
-    log(
-        "world/proposals",
-        boxes3d(prop, labels=[f"{s:.2f}" for s in pscore], colors=(150, 150, 150), radius=0.015, show_labels=False),
-        len(prop),
-    )
-
-    # -- grid pyramid and fused features of the selected RoIs
-    ids = select_rois(trace, rois)
-    ids = ids[trace.grid.roi_batch_index.cpu().numpy()[ids] == 0] if ids.size else ids
-    idx_t = torch.as_tensor(ids, dtype=torch.long)
-    for k, lv in enumerate(trace.grid.levels):
-        # (RoIs, grid points, C) -> one row per grid point; flatten, not reshape(n, -1): a frame may have no RoIs
-        p = lv.points[idx_t].reshape(-1, 3).detach().cpu().numpy()
-        pooled = lv.features[idx_t].flatten(0, 1).detach().norm(dim=1).cpu().numpy()
-        empty = lv.empty[idx_t].reshape(-1).cpu().numpy()
-        if color_grid_by == "level":
-            col = np.tile(np.array(LEVEL_COLORS[k % len(LEVEL_COLORS)], np.uint8), (len(p), 1))
-        else:
-            col = colormap(pooled, "turbo")
-        col[empty] = (90, 90, 90)  # no source voxel within the radius
-        log(f"world/grid/L{k}", rr.Points3D(p, colors=col, radii=0.04 + 0.02 * k, labels=None, class_ids=None), len(p))
-        fused = trace.fused.levels[k][idx_t].flatten(0, 1).detach().norm(dim=1).cpu().numpy()
-        log(f"world/fused/L{k}", rr.Points3D(p, colors=colormap(fused, "plasma"), radii=0.04 + 0.02 * k), len(p))
-
-    # -- detections with DADCS numbers
-    det = trace.detections.frame(0)
-    keep = det.scores >= score_thresh
-    dboxes = det.boxes[keep].cpu()
-    dlabels = det.labels[keep].cpu().numpy()
-    dscores = det.scores[keep].cpu().numpy()
-    rows = det.roi_index[keep].cpu().numpy()
-    dens = trace.density
-    npts = dens.num_points[rows].cpu().numpy()
-    dist = dens.distance[rows].cpu().numpy()
-    dfeat = dens.density[rows].cpu().numpy()
-    names = [class_names[int(lb) - 1] for lb in dlabels]
-    text = [f"{n} {s:.2f} n={int(c)} {d:.1f}m" for n, s, c, d in zip(names, dscores, npts, dist, strict=True)]
-    # labels on screen only while they stay readable; with more boxes they show on hover and in the DADCS table
-    show = len(dboxes) <= 12
-    log(
-        "world/detections",
-        boxes3d(dboxes, labels=text, class_ids=dlabels.astype(np.int64), radius=0.04, show_labels=show),
-        len(dboxes),
-    )
-
-    table = [
-        "| # | class | score | points in box | distance (m) | density feature | RoI |",
-        "|---|---|---|---|---|---|---|",
-    ]
-    for i, (n, s, c, d, f, r) in enumerate(zip(names, dscores, npts, dist, dfeat, rows, strict=True)):
-        fstr = ", ".join(f"{v:.2f}" for v in np.atleast_1d(f)) if np.size(f) else "-"
-        table.append(f"| {i} | {n} | {s:.3f} | {int(c)} | {d:.1f} | {fstr} | {int(r)} |")
-    log("dadcs", rr.TextDocument("\n".join(table), media_type=rr.MediaType.MARKDOWN), 1)
-
-    # -- ground truth and TP / FP / FN
-    if labels is not None:
-        gt_ids = np.array([class_names.index(n) + 1 if n in class_names else 0 for n in labels.names], dtype=np.int64)
-        log(
-            "world/gt",
-            boxes3d(labels.boxes, labels=list(labels.names), class_ids=gt_ids, radius=0.02, show_labels=False),
-            len(labels.boxes),
-        )
-        if labels.pred_status is not None and labels.gt_status is not None:
-            st = labels.pred_status[keep.cpu().numpy()]
-            tp, fp = st >= 0, st < 0
-            fn = labels.gt_status == -1
-            log(
-                "world/tp", boxes3d(dboxes[torch.as_tensor(tp)], colors=STATUS_COLORS["tp"], radius=0.06), int(tp.sum())
-            )
-            log(
-                "world/fp", boxes3d(dboxes[torch.as_tensor(fp)], colors=STATUS_COLORS["fp"], radius=0.06), int(fp.sum())
-            )
-            log("world/fn", boxes3d(labels.boxes[fn], colors=STATUS_COLORS["fn"], radius=0.06), int(fn.sum()))
-
-    # -- stats and summary
-    for stage, sec in trace.timings.items():
-        rec.log(f"stats/time/{stage}", rr.Scalars(sec))
-    for what, n in (
-        ("points", len(pts)),
-        ("voxels", len(centres)),
-        ("proposals", len(prop)),
-        ("detections", len(dboxes)),
-    ):
-        rec.log(f"stats/count/{what}", rr.Scalars(n))
-    total = sum(trace.timings.values())
-    lines = [
-        f"# {title or 'Frame'} (frame {frame})",
-        "",
-        f"- points: **{len(pts):,}**, non-empty voxels: **{len(centres):,}**",
-        "- active sites: "
-        + ", ".join(
-            f"{short} {int((trace.sparse.levels[n].indices[:, 0] == 0).sum()):,}" for n, short in SPARSE_NAMES.items()
-        ),
-        f"- proposals: **{len(prop)}**, detections: **{len(dboxes)}**"
-        + (f" (score ≥ {score_thresh:.2f})" if score_thresh > 0 else ""),
-        f"- RoIs shown in the grid pyramid: {', '.join(str(int(i)) for i in ids) or 'none'}",
-        f"- RPN heat map scaled from its minimum to its maximum score, [{score_min:.3f}, {score_max:.3f}]",
-    ]
-    if labels is not None and labels.pred_status is not None:
-        st = labels.pred_status[keep.cpu().numpy()]
-        lines.append(
-            f"- vs ground truth ({len(labels.boxes)} boxes): TP {int((st >= 0).sum())}, FP {int((st < 0).sum())}, "
-            f"FN {int((labels.gt_status == -1).sum())}"
-        )
-    lines += ["", "| stage | time (s) |", "|---|---|"]
-    lines += [f"| {s} | {t:.3f} |" for s, t in trace.timings.items()]
-    lines.append(f"| **total** | **{total:.3f}** |")
-    log("summary", rr.TextDocument("\n".join(lines), media_type=rr.MediaType.MARKDOWN), 1)
-    return counts
+    return log_view(rec, view, frame=frame, score_thresh=score_thresh)
 
 
 def default_blueprint() -> rrb.Blueprint:
     """Tabs of 3D views (detections with the grid pyramid, backbone levels, proposals, everything) on the left; BEV
     images, the DADCS table / summary and the stage times on the right."""
-    import rerun.blueprint as rrb
+    import rerun.blueprint as rrb  # optional heavy dependency of the Rerun adapter
 
     detections = [
         "+ world/points",

@@ -18,6 +18,7 @@ from collections.abc import Sequence
 
 from detector.cli import ArgumentParser, UsageError, add_openpcdet_arguments, check_device, parse
 from workbench.process import exposure_warning, parse_host, resolve_port, run_cli, shielded
+from workbench.viser_app import serve
 
 __all__ = ["build_parser", "main"]
 
@@ -51,8 +52,6 @@ def main(argv: Sequence[str] | None = None, *, stop: threading.Event | None = No
 
 
 def _run(args: argparse.Namespace, stop: threading.Event | None) -> int:
-    from workbench.viser_app import serve
-
     # every check that needs neither the frames nor the model comes first, and the address is bound once to see
     host = parse_host(args.host)
     check_device(args.device)

@@ -10,16 +10,21 @@ Scene tree (stable names, checked by the tests):
 ``/detections/d{i}``    final boxes (wireframe, class colours, clickable: a click selects the box's RoI)
 ``/gt``                 ground truth (white line segments) when labels are known
 ``/tpfp``               detections matched (green) / unmatched (red) to the ground truth
+``/fn``                 missed ground truth (yellow)
 ``/roi/box``            the selected detection, highlighted
 ``/roi/grid/L{k}``      POP-Pool grid points of the selected RoI, level k, coloured by pooled-feature norm
 ``/roi/fused/L{k}``     the same points coloured by the norm of POP-Fuse's output
 ``/fp_focus``           the false positive the FP browser points at
 ======================  ==============================================================================================
 
+What is drawn, and in which colours, comes from :class:`workbench.scene.FrameView` (the Rerun recording of
+``workbench.inspect`` draws the same view); this module adds the interaction. Frames, model and labels come from
+:mod:`workbench.session`.
+
 GUI: one visibility checkbox per layer (sets ``handle.visible``), a score-threshold slider and class dropdown that
 show/hide the detection boxes live, a frame slider with play/pause (directories and datasets), a markdown panel with
 the selected box's DADCS numbers, the BEV feature map and RPN heat map as images, and an FP browser (previous/next
-over a false-positive table, jumping to the frame and highlighting the box).
+over a false-positive table, jumping to the frame and highlighting the box), and the colour legend.
 
 From a notebook::
 
@@ -35,6 +40,7 @@ import sys
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -43,16 +49,29 @@ import torch
 
 from detector.boxes import boxes_to_viser, corners
 from detector.cli import UsageError
+from detector.data.io import read_calib, read_label, read_points
+from detector.data.kitti import labels_to_lidar
 from detector.stages import Trace
-from workbench.rerun_log import CLASS_COLORS, STATUS_COLORS, FrameLabels, bev_image, colormap, pca_rgb
+from workbench.analysis import false_positives as fpa
+from workbench.evaluate import load_predictions
+from workbench.process import check_bindable, free_port, parse_host, url_host
+from workbench.scene import FOCUS_COLOR, SELECTED_COLOR, BoxLayer, FrameView, PointLayer, grid_layers
+from workbench.session import FrameInput, FrameLabels, Session, open_model, resolve_frames
 
 if TYPE_CHECKING:
     import pandas as pd
     import viser
 
-__all__ = ["LAYERS", "ViewFrame", "WorkbenchApp", "box_segments", "serve", "start_server"]
+__all__ = [
+    "LAYERS",
+    "ViewFrame",
+    "WorkbenchApp",
+    "box_segments",
+    "fp_table_from_predictions",
+    "serve",
+    "start_server",
+]
 
-SPARSE_NAMES = {"x_conv1": "1x", "x_conv2": "2x", "x_conv3": "4x", "x_conv4": "8x"}
 #: Layer groups with a visibility checkbox, and whether each starts visible.
 LAYERS: dict[str, bool] = {
     "points": True,
@@ -65,10 +84,13 @@ LAYERS: dict[str, bool] = {
     "detections": True,
     "gt": True,
     "tpfp": False,
+    "fn": False,
     "roi": True,
     "fp_focus": True,
 }
 _EDGES = np.array([(0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4), (0, 4), (1, 5), (2, 6), (3, 7)])
+_FUSED_LIFT = np.float32([0, 0, 0.02])
+"""POP-Fuse points sit this far above the grid points they share positions with, so both stay visible."""
 
 
 @dataclass(frozen=True)
@@ -87,6 +109,13 @@ def box_segments(boxes: torch.Tensor | np.ndarray) -> np.ndarray:
         return np.zeros((0, 2, 3), np.float32)
     c = corners(b).numpy()  # (N, 8, 3)
     return c[:, _EDGES].reshape(-1, 2, 3).astype(np.float32)
+
+
+def _segments(layers: Sequence[BoxLayer]) -> tuple[np.ndarray, np.ndarray]:
+    """Edge segments of the boxes of ``layers`` and their colours, (S, 2, 3) each (one colour per box edge)."""
+    seg = [box_segments(ly.boxes) for ly in layers]
+    col = [np.repeat(ly.colors, 12 * 2, axis=0).reshape(-1, 2, 3) for ly in layers]
+    return np.concatenate(seg), np.concatenate(col).astype(np.uint8)
 
 
 #: Debian's Chromium and the launch flags for headless use on a machine with no display and no network
@@ -115,9 +144,7 @@ def start_server(host: str = "127.0.0.1", port: int | None = None) -> viser.Vise
     Raises:
         UsageError: one line: the port is in use, the address is not one of this machine's, ...
     """
-    import viser
-
-    from workbench.process import check_bindable, free_port, parse_host
+    import viser  # optional heavy dependency: only the browser workbench needs it
 
     host = parse_host(host)
     if port is None:
@@ -172,6 +199,7 @@ class WorkbenchApp:
         self._layers: dict[str, list[Any]] = {k: [] for k in LAYERS}
         self._det_handles: list[Any] = []
         self.frame: ViewFrame | None = None
+        self.view: FrameView | None = None
         self.frame_index = -1
         self.selected: int | None = None
         self.fp_index = -1
@@ -200,6 +228,7 @@ class WorkbenchApp:
             self.count_info = gui.add_markdown("")
         with gui.add_folder("Layers"):
             self.layer_boxes = {name: gui.add_checkbox(name, on) for name, on in LAYERS.items()}
+            self.legend = gui.add_markdown("")
         with gui.add_folder("Selected RoI"):
             self.roi_panel = gui.add_markdown("Click a detection box to select its RoI.")
         with gui.add_folder("False positives", visible=self.fp_table is not None):
@@ -262,68 +291,20 @@ class WorkbenchApp:
             self.select_detection(None)
 
     def _draw(self, frame: ViewFrame) -> None:
-        scene, tr = self.server.scene, frame.trace
-        pts = tr.points.frame_points(0).detach().cpu().numpy()
-        if self.max_points is not None and len(pts) > self.max_points:
-            pts = pts[np.linspace(0, len(pts) - 1, self.max_points).astype(np.int64)]
-        inten = pts[:, 3] if pts.shape[1] > 3 else np.zeros(len(pts))
-        hi = float(np.percentile(inten, 98)) if len(inten) else 1.0
-        self._add(
-            "points",
-            scene.add_point_cloud(
-                "/points",
-                np.ascontiguousarray(pts[:, :3], np.float32),
-                colormap(inten, "plasma", 0.0, max(hi, 1e-3)),
-                point_size=0.06,
-                precision="float32",
-            ),
-        )
-        vx = tr.voxels
-        sel = vx.coords[:, 0] == 0
-        vc = vx.centers()[sel].cpu().numpy().astype(np.float32)
-        self._add(
-            "voxels",
-            scene.add_point_cloud(
-                "/voxels",
-                vc,
-                colormap(vx.num_points[sel].cpu().numpy(), "viridis", 1, 5),
-                point_size=float(vx.voxel_size[0]),
-                precision="float32",
-            ),
-        )
-        for name, short in SPARSE_NAMES.items():
-            st = tr.sparse.levels[name]
-            m = st.indices[:, 0] == 0
-            xyz = tr.sparse.centers(name)[m].detach().cpu().numpy().astype(np.float32)
-            self._add(
-                f"sparse/{short}",
-                scene.add_point_cloud(
-                    f"/sparse/{short}",
-                    xyz,
-                    pca_rgb(st.features[m]),
-                    point_size=float(tr.sparse.voxel_size[0] * tr.sparse.strides[name]),
-                    precision="float32",
-                ),
-            )
-        pm = tr.proposals.mask[0]
-        self._add(
-            "proposals",
-            scene.add_line_segments(
-                "/proposals",
-                box_segments(tr.proposals.rois[0][pm].cpu()),
-                (150, 150, 150),
-                thickness=2.0,
-                thickness_units="screen",
-            ),
-        )
-        det = tr.detections.frame(0)
+        """Draw the :class:`FrameView` of ``frame`` (no grid pyramid: that follows a click on a detection)."""
+        scene = self.server.scene
+        view = FrameView.from_trace(frame.trace, frame.labels, self.class_names, rois=[], max_points=self.max_points)
+        self.view = view
+        for layer in (view.points, view.voxels, *view.sparse):
+            self._add(layer.name, self._cloud(f"/{layer.name}", layer))
+        self._add("proposals", self._lines("/proposals", [view.proposals], 2.0))
+        det = view.detections
         if len(det):
-            pos, dims, wxyz = boxes_to_viser(det.boxes.cpu())
+            pos, dims, wxyz = boxes_to_viser(torch.from_numpy(det.boxes))
             for i in range(len(det)):
-                name = self.class_names[int(det.labels[i]) - 1]
                 h = scene.add_box(
                     f"/detections/d{i}",
-                    color=CLASS_COLORS.get(name, (200, 200, 200)),
+                    color=tuple(int(c) for c in det.colors[i]),
                     dimensions=dims[i],
                     wireframe=True,
                     wxyz=wxyz[i],
@@ -332,35 +313,36 @@ class WorkbenchApp:
                 h.on_click(lambda _, i=i: self.select_detection(i))
                 self._layers["detections"].append(h)
                 self._det_handles.append(h)
-        if frame.labels is not None:
-            self._add(
-                "gt",
-                scene.add_line_segments(
-                    "/gt", box_segments(frame.labels.boxes), (255, 255, 255), thickness=2.0, thickness_units="screen"
-                ),
-            )
-        self._draw_images(tr)
+        if view.gt is not None:
+            self._add("gt", self._lines("/gt", [view.gt], 2.0))
+        status = view.status_layers()
+        if status is not None:
+            self._add("fn", self._lines("/fn", [status[2]], 4.0))
+        self.bev_image.image = view.bev_features.image
+        self.rpn_image.image = view.rpn_scores.image
+        self.legend.content = "  \n".join(f"`#{r:02x}{g:02x}{b:02x}` {k}" for k, (r, g, b) in view.legend.items())
         names = "" if self.frame_names is None else f" (`{self.frame_names[self.frame_index]}`)"
         self.frame_info.content = f"frame **{self.frame_index}** / {self.num_frames}{names}: {frame.name}"
 
-    def _draw_images(self, tr: Trace) -> None:
-        bev = tr.bev.features[0].detach().float().cpu()
-        c, h, w = bev.shape
-        self.bev_image.image = bev_image(pca_rgb(bev.reshape(c, -1).T).reshape(h, w, 3))
-        score = tr.proposals.score_map[0].detach().cpu().numpy()
-        lo, hi = (float(score.min()), float(score.max())) if score.size else (0.0, 1.0)
-        self.rpn_image.image = bev_image(colormap(score, "magma", lo, max(hi, lo + 1e-6)).reshape(h, w, 3))
+    def _cloud(self, name: str, layer: PointLayer, lift: np.ndarray | None = None) -> Any:
+        """A point layer as a float32 point cloud (point size = the layer's diameter)."""
+        p = layer.positions if lift is None else layer.positions + lift
+        return self.server.scene.add_point_cloud(name, p, layer.colors, point_size=layer.size, precision="float32")
+
+    def _lines(self, name: str, layers: Sequence[BoxLayer], thickness: float) -> Any:
+        """Box layers as one set of coloured edge segments (``thickness`` in screen pixels)."""
+        seg, col = _segments(layers)
+        return self.server.scene.add_line_segments(name, seg, col, thickness=thickness, thickness_units="screen")
 
     # ------------------------------------------------------------------------------------------------------ filter
 
     def detection_mask(self) -> np.ndarray:
         """(K,) bool: detections of the current frame passing the score threshold and the class filter."""
-        assert self.frame is not None
-        det = self.frame.trace.detections.frame(0)
-        keep = det.scores.cpu().numpy() >= float(self.score_slider.value)
+        assert self.view is not None
+        keep = self.view.numbers.scores >= float(self.score_slider.value)
         cls = self.class_dropdown.value
         if cls != "all":
-            keep &= det.labels.cpu().numpy() == self.class_names.index(cls) + 1
+            keep &= np.array([n == cls for n in self.view.numbers.names], bool).reshape(-1)
         return keep
 
     def visible_detections(self) -> list[int]:
@@ -370,7 +352,7 @@ class WorkbenchApp:
     def apply_filter(self) -> None:
         """Show the detection boxes (and the TP/FP layer) that pass the score threshold and class filter."""
         with self._lock:
-            if self.frame is None:
+            if self.view is None:
                 return
             keep = self.detection_mask()
             on = bool(self.layer_boxes["detections"].value)
@@ -379,23 +361,9 @@ class WorkbenchApp:
             for h in self._layers["tpfp"]:
                 h.remove()
             self._layers["tpfp"].clear()
-            lab = self.frame.labels
-            if lab is not None and lab.pred_status is not None and len(keep):
-                boxes = self.frame.trace.detections.frame(0).boxes.cpu()
-                seg, col = [], []
-                for matched, color in (
-                    (lab.pred_status >= 0, STATUS_COLORS["tp"]),
-                    (lab.pred_status < 0, STATUS_COLORS["fp"]),
-                ):
-                    s = box_segments(boxes[torch.as_tensor(matched & keep)])
-                    seg.append(s)
-                    col.append(np.tile(np.array(color, np.uint8), (len(s), 2, 1)))
-                self._add(
-                    "tpfp",
-                    self.server.scene.add_line_segments(
-                        "/tpfp", np.concatenate(seg), np.concatenate(col), thickness=4.0, thickness_units="screen"
-                    ),
-                )
+            status = self.view.status_layers(keep) if self.view is not None and len(keep) else None
+            if status is not None:
+                self._add("tpfp", self._lines("/tpfp", status[:2], 4.0))
             n = len(self.visible_detections())
             self.count_info.content = f"{n} of {len(keep)} detections shown"
 
@@ -411,56 +379,37 @@ class WorkbenchApp:
             for h in self._layers["roi"]:
                 h.remove()
             self._layers["roi"].clear()
-            if index is None or self.frame is None:
+            if index is None or self.view is None or self.frame is None:
                 self.roi_panel.content = "Click a detection box to select its RoI."
                 self.selected = None
                 return
-            tr = self.frame.trace
-            det = tr.detections.frame(0)
-            if not 0 <= index < len(det):
-                raise IndexError(f"detection {index} outside [0, {len(det)})")
-            row = int(det.roi_index[index])
-            scene = self.server.scene
-            for k, lv in enumerate(tr.grid.levels):
-                p = lv.points[row].detach().cpu().numpy().astype(np.float32)
-                col = colormap(lv.features[row].detach().norm(dim=1).cpu().numpy(), "turbo")
-                col[lv.empty[row].cpu().numpy()] = (90, 90, 90)
-                size = 0.08 + 0.04 * k
-                self._add("roi", scene.add_point_cloud(f"/roi/grid/L{k}", p, col, point_size=size, precision="float32"))
-                fused = tr.fused.levels[k][row].detach().reshape(p.shape[0], -1).norm(dim=1).cpu().numpy()
-                fh = scene.add_point_cloud(
-                    f"/roi/fused/L{k}",
-                    p + np.float32([0, 0, 0.02]),
-                    colormap(fused, "plasma"),
-                    point_size=size,
-                    precision="float32",
-                )
-                self._add("roi", fh)
-            pos, dims, wxyz = boxes_to_viser(det.boxes[index : index + 1].cpu())
-            self._add(
-                "roi",
-                scene.add_box(
-                    "/roi/box",
-                    color=(255, 255, 0),
-                    dimensions=dims[0] * 1.05,
-                    wireframe=True,
-                    wxyz=wxyz[0],
-                    position=pos[0],
-                ),
+            tr, view, n = self.frame.trace, self.view, self.view.numbers
+            if not 0 <= index < len(view.detections):
+                raise IndexError(f"detection {index} outside [0, {len(view.detections)})")
+            row = int(n.roi_rows[index])
+            grid, fused = grid_layers(tr, np.array([row]))
+            for g, f in zip(grid, fused, strict=True):
+                self._add("roi", self._cloud(f"/roi/{g.name}", g))
+                self._add("roi", self._cloud(f"/roi/{f.name}", f, _FUSED_LIFT))
+            pos, dims, wxyz = boxes_to_viser(torch.from_numpy(view.detections.boxes[index : index + 1]))
+            box = self.server.scene.add_box(
+                "/roi/box",
+                color=SELECTED_COLOR,
+                dimensions=dims[0] * 1.05,
+                wireframe=True,
+                wxyz=wxyz[0],
+                position=pos[0],
             )
-            d = tr.density
-            name = self.class_names[int(det.labels[index]) - 1]
-            dens = d.density[row].cpu().numpy().reshape(-1)
+            self._add("roi", box)
             status = ""
-            lab = self.frame.labels
-            if lab is not None and lab.pred_status is not None:
-                status = f"\n- vs ground truth: **{'TP' if lab.pred_status[index] >= 0 else 'FP'}**"
+            if view.det_status is not None:
+                status = f"\n- vs ground truth: **{'TP' if view.det_status[index] >= 0 else 'FP'}**"
             self.roi_panel.content = (
-                f"**detection {index}** ({name}), RoI row {row}\n\n"
-                f"- score: **{float(det.scores[index]):.3f}** (logit {float(d.logits[row]):.3f})\n"
-                f"- points in box: **{int(d.num_points[row])}**\n"
-                f"- distance: **{float(d.distance[row]):.1f} m**\n"
-                f"- density feature: {', '.join(f'{v:.3f}' for v in dens) or '-'}\n"
+                f"**detection {index}** ({n.names[index]}), RoI row {row}\n\n"
+                f"- score: **{float(n.scores[index]):.3f}** (logit {float(n.logits[index]):.3f})\n"
+                f"- points in box: **{int(n.num_points[index])}**\n"
+                f"- distance: **{float(n.distance[index]):.1f} m**\n"
+                f"- density feature: {', '.join(f'{v:.3f}' for v in n.density[index]) or '-'}\n"
                 f"- grid levels: {', '.join(f'{lv.source} {lv.grid_shape}' for lv in tr.grid.levels)}" + status
             )
             self.selected = index  # last: a reader polling ``selected`` sees the layers and panel complete
@@ -490,7 +439,7 @@ class WorkbenchApp:
                 "fp_focus",
                 self.server.scene.add_box(
                     "/fp_focus",
-                    color=(255, 0, 0),
+                    color=FOCUS_COLOR,
                     dimensions=dims[0] * 1.1,
                     wireframe=True,
                     wxyz=wxyz[0],
@@ -534,8 +483,6 @@ class WorkbenchApp:
     @property
     def url(self) -> str:
         """Where to open the app (a server bound to all interfaces is opened through loopback; IPv6 in brackets)."""
-        from workbench.process import url_host
-
         return f"http://{url_host(self.server.get_host())}:{self.server.get_port()}"
 
     def layer_handles(self, name: str) -> list[Any]:
@@ -570,7 +517,7 @@ def serve(
     Args:
         target: a point file, folder of point files or KITTI dataset root (the detector runs here, frame by frame,
             with its trace), or ready :class:`ViewFrame` objects (then ``class_names`` is required).
-        checkpoint: model checkpoint (see :func:`workbench.inspect.resolve_model`).
+        checkpoint: model checkpoint (see :func:`workbench.session.resolve_model`).
         preset: preset name (untrained weights), or with ``checkpoint`` the architecture to load into.
         openpcdet_cfg: the model yaml of an OpenPCDet ``checkpoint`` (``.pth``).
         cfg_root: OpenPCDet's ``tools/`` folder for that yaml's ``_BASE_CONFIG_``.
@@ -583,12 +530,6 @@ def serve(
         device: where the detector runs.
         split: ImageSets split of a dataset root.
     """
-    from functools import lru_cache
-
-    from detector.data.fov import model_points
-    from detector.data.io import read_calib, read_points
-    from workbench.inspect import frame_labels, resolve_frames, resolve_model
-
     if not isinstance(target, str):
         frames = list(target)
         if class_names is None:
@@ -602,22 +543,16 @@ def serve(
             frame_names=[f.name for f in frames],
             max_points=max_points,
         )
-    inputs = resolve_frames(target, labels=None, calib=None, split=split, ids=None)
-    model, warning = resolve_model(checkpoint, preset, device, openpcdet_cfg, cfg_root)
-    if warning:
-        print(f"WARNING: {warning}", file=sys.stderr)
-    names = model.cfg.class_names
+    inputs = resolve_frames(target, split=split)
+    model = open_model(checkpoint, preset, device=device, openpcdet_cfg=openpcdet_cfg, cfg_root=cfg_root)
+    session = Session(tuple(inputs), model)
 
     @lru_cache(maxsize=4)
     def load(i: int) -> ViewFrame:
-        fr = inputs[i]
-        calib = read_calib(fr.calib) if fr.calib is not None else None
-        pts, note = model_points(read_points(fr.points).points, calib, fr.points, model.cfg.data)
-        if note:
-            print(f"note: {note}", file=sys.stderr)
-        out = model.detect(pts, trace=True)
-        assert out.trace is not None
-        return ViewFrame(fr.name, out.trace, frame_labels(fr, out.detections, names))
+        d = session.detect(i)
+        if d.note:
+            print(f"note: {d.note}", file=sys.stderr)
+        return ViewFrame(d.name, d.trace, d.labels)
 
     fp = fp_table_from_predictions(inputs, predictions) if predictions else None
     server = start_server(host, port)
@@ -626,9 +561,9 @@ def serve(
             server,
             load,
             len(inputs),
-            names,
+            session.class_names,
             fp_table=fp,
-            frame_names=[f.name for f in inputs],
+            frame_names=session.frame_names(),
             max_points=max_points,
             title=f"POP-RCNN workbench — {model.cfg.name}",
         )
@@ -637,17 +572,11 @@ def serve(
         raise
 
 
-def fp_table_from_predictions(inputs: Sequence[Any], pred_dir: str) -> pd.DataFrame:
+def fp_table_from_predictions(inputs: Sequence[FrameInput], pred_dir: str) -> pd.DataFrame:
     """The false-positive table of KITTI result files against the labels of ``inputs`` (:class:`FrameInput` list).
 
     Frames without a label or calibration file are left out.
     """
-    from detector.cli import UsageError
-    from detector.data.io import read_calib, read_label, read_points
-    from detector.data.kitti import labels_to_lidar
-    from workbench.analysis import false_positives as fpa
-    from workbench.evaluate import load_predictions
-
     labelled = [f for f in inputs if f.label is not None and f.calib is not None]
     if not labelled:
         raise UsageError("--predictions needs frames with labels and calibration (a KITTI-layout dataset)")
