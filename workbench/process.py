@@ -60,6 +60,7 @@ __all__ = [
     "exposure_warning",
     "find_rerun",
     "free_port",
+    "host_port",
     "http_get",
     "kill_tree",
     "listening_ports",
@@ -131,7 +132,7 @@ def _bind_error(host: str, port: int, flag: str, e: OSError) -> str:
         return f"--host {host}: not an address of this machine (cannot bind it); use 127.0.0.1 or a local address"
     if e.errno == errno.EACCES:
         return f"{flag} {port}: permission denied (ports below 1024 need privileges); choose another or 'auto'"
-    return f"cannot bind {_hostport(host, port)} ({e.strerror or e})"
+    return f"cannot bind {host_port(host, port)} ({e.strerror or e})"
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -167,7 +168,8 @@ def url_host(host: str) -> str:
     return f"[{ip}]" if ip.version == 6 else str(ip)
 
 
-def _hostport(host: str, port: int) -> str:
+def host_port(host: str, port: int) -> str:
+    """``host:port`` as written in messages (IPv6 bracketed)."""
     return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
 
 

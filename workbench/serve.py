@@ -17,7 +17,7 @@ import threading
 from collections.abc import Sequence
 
 from detector.cli import ArgumentParser, UsageError, add_openpcdet_arguments, check_device, parse
-from workbench.process import exposure_warning, parse_host, resolve_port, run_cli, shielded
+from workbench.process import exposure_warning, host_port, parse_host, resolve_port, run_cli, shielded
 from workbench.viser_app import serve
 
 __all__ = ["build_parser", "main"]
@@ -78,8 +78,7 @@ def _run(args: argparse.Namespace, stop: threading.Event | None) -> int:
     except OSError as e:
         raise UsageError(f"cannot serve on {host}:{args.port} ({e.strerror or e})") from None
     try:
-        bound = f"[{host}]:{app.server.get_port()}" if ":" in host else f"{host}:{app.server.get_port()}"
-        note = f"bound to {bound}; Ctrl-C to stop" if warning else "Ctrl-C to stop"
+        note = f"bound to {host_port(host, app.server.get_port())}; Ctrl-C to stop" if warning else "Ctrl-C to stop"
         print(f"serving the workbench at {app.url}  ({note})", flush=True)
         done = stop or threading.Event()
         while not done.wait(timeout=1.0):  # sleeps; wakes once a second so Ctrl-C is handled promptly
