@@ -35,6 +35,7 @@ import tempfile
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from tqdm.auto import tqdm
 
@@ -66,6 +67,10 @@ from workbench.session import (
     resolve_frames,
     resolve_model,
 )
+
+if TYPE_CHECKING:
+    import rerun as rr
+    import rerun.blueprint as rrb
 
 __all__ = [
     "DEMO_CHECKPOINT",
@@ -201,7 +206,11 @@ def _checked_frames(args: argparse.Namespace) -> list[FrameInput]:
 
 
 def _open_sink(
-    args: argparse.Namespace, rec, blueprint, stack: contextlib.ExitStack, save_path: Path | None
+    args: argparse.Namespace,
+    rec: rr.RecordingStream,
+    blueprint: rrb.Blueprint,
+    stack: contextlib.ExitStack,
+    save_path: Path | None,
 ) -> tuple[Path | None, ChildServer | None, str]:
     """Point ``rec`` at its output: a hidden temporary ``.rrd`` beside ``save_path`` (renamed when complete), a running
     viewer, a spawned one, or a web viewer we serve. Returns ``(temporary file, server, where it streams)``."""
@@ -235,7 +244,7 @@ def _frame_rois(rois: str | list[int], n_rois: int, name: str) -> str | list[int
     return kept
 
 
-def _log_frames(args: argparse.Namespace, rec, session: Session, rois: str | list[int]) -> None:
+def _log_frames(args: argparse.Namespace, rec: rr.RecordingStream, session: Session, rois: str | list[int]) -> None:
     """Detect and log every frame of the session, one step of the ``frame`` timeline each, with a line per frame."""
     model, frames = session.model, session.frames
     log_static(rec, session.class_names)
