@@ -54,18 +54,7 @@ from detector.cli import (
 )
 from detector.data.io import Calibration, KittiObject, LabelError, atomic_write, read_label, write_label
 from detector.data.kitti import KittiDataset, KittiFrame
-from workbench.analysis.breakdown import (
-    kitti_summary_table,
-    metrics_table,
-    recall_by_points,
-    table_i,
-    table_kitti_val,
-    table_range,
-    to_markdown,
-    unknown_classes_note,
-    waymo_summary_table,
-    write_metrics_csv,
-)
+from workbench.analysis import breakdown as bd
 from workbench.analysis.kitti_ap import KittiResult, evaluate_kitti
 from workbench.analysis.matching import EvalInputs, FrameRecord, build_inputs
 from workbench.analysis.paper import published_table
@@ -332,7 +321,7 @@ def evaluate_split(
     inputs = build_inputs(_records(dataset, ids, predictions), progress=progress, total=len(ids))
     kitti = evaluate_kitti(inputs, metrics=("bbox", "bev", "3d"), progress=progress)
     waymo = evaluate_waymo(inputs, range_mode=range_mode, progress=progress)
-    table = metrics_table(kitti, waymo, include_2d=True)
+    table = bd.metrics_table(kitti, waymo, include_2d=True)
     return Evaluation(inputs, kitti, waymo, table, dict(info or {}))
 
 
@@ -369,7 +358,7 @@ def _report(ev: Evaluation, figures: Sequence[str] = tuple(FIGURES)) -> str:
         f"- Frames without a prediction file (scored as no detections): {len(missing)}"
         + (": " + ", ".join(missing[:20]) + (" ..." if len(missing) > 20 else "") if missing else ""),
         "- Ground truth lines: " + ", ".join(f"{k} {v}" for k, v in counts.items()),
-        *([f"- {note}"] if (note := unknown_classes_note(inputs.unknown_classes)) else []),
+        *([f"- {note}"] if (note := bd.unknown_classes_note(inputs.unknown_classes)) else []),
         f"- Waymo-style range: centre distance `{info.get('range_mode')}` "
         "(`3d` = official Hypot3, `bev` = hypot(x, y)); Vehicle = KITTI Car",
         "",
@@ -377,7 +366,7 @@ def _report(ev: Evaluation, figures: Sequence[str] = tuple(FIGURES)) -> str:
         "",
         "## Waymo-style by object type (layout of the paper's Table I)",
         "",
-        to_markdown(table_i(ours, pub)),
+        bd.to_markdown(bd.table_i(ours, pub)),
         "",
     ]
     for cat, no in (("Car", "II"), ("Pedestrian", "III"), ("Cyclist", "IV")):
@@ -385,24 +374,24 @@ def _report(ev: Evaluation, figures: Sequence[str] = tuple(FIGURES)) -> str:
         lines += [
             f"## {name} by range, mAP/mAPH (layout of Table {no})",
             "",
-            to_markdown(table_range(ours, pub, cat)),
+            bd.to_markdown(bd.table_range(ours, pub, cat)),
             "",
         ]
     lines += [
         "## KITTI 3D AP R40, IoU 0.7 Car / 0.5 Cyclist (layout of the KITTI val table)",
         "",
-        to_markdown(table_kitti_val(ours, pub)),
+        bd.to_markdown(bd.table_kitti_val(ours, pub)),
         "",
         "## All KITTI metrics of this run",
         "",
         "R40 and R11, 2D (bbox, with DontCare regions), AOS (when the predictions carry alpha), BEV and 3D; IoU set "
         "`strict` = 0.7/0.5/0.5, `loose` = 0.5/0.25/0.25 for BEV/3D (the 2D loose set is the official 0.7/0.5/0.5).",
         "",
-        to_markdown(kitti_summary_table(ours)),
+        bd.to_markdown(bd.kitti_summary_table(ours)),
         "",
         "## All Waymo-style metrics of this run (AP/APH, number of ground-truth boxes)",
         "",
-        to_markdown(waymo_summary_table(ours)),
+        bd.to_markdown(bd.waymo_summary_table(ours)),
         "",
         "## Figures",
         "",
@@ -431,7 +420,7 @@ def _render(ev: Evaluation, figures: bool) -> dict[str, bytes]:
         for name, fig in (
             ("ap_vs_range.png", plot_ap_vs_range(ev.table, published_table())),
             ("pr_curves.png", plot_pr_curves(ev.kitti, ev.waymo)),
-            ("recall_vs_points.png", plot_recall_vs_points(recall_by_points(ev.waymo))),
+            ("recall_vs_points.png", plot_recall_vs_points(bd.recall_by_points(ev.waymo))),
         ):
             buf = io.BytesIO()
             fig.savefig(buf, format="png", dpi=110)
@@ -442,7 +431,7 @@ def _render(ev: Evaluation, figures: bool) -> dict[str, bytes]:
 def _write_files(ev: Evaluation, folder: Path, *, figures: bool) -> list[str]:
     """Render everything in memory, then write ``metrics.csv``, ``report.md`` and the PNGs into ``folder``."""
     files = _render(ev, figures)
-    write_metrics_csv(ev.table, folder / "metrics.csv")
+    bd.write_metrics_csv(ev.table, folder / "metrics.csv")
     for name, data in files.items():
         with atomic_write(folder / name, "wb") as f:
             f.write(data)
