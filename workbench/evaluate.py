@@ -21,46 +21,57 @@ detector ran, the ``predictions/<id>.txt`` files) of an earlier run that this ru
 folder never mixes two runs. Without ``--predictions`` the detector runs over the split
 (``--checkpoint``, ``--preset``, or by default the demo model in ``assets/models``) and writes its KITTI result files
 (with scores, the 2D box projected through ``P2``) to ``OUT_DIR/predictions`` first, so other tools can read them;
-:func:`predict_split` runs any ``predict(frame) -> list[KittiObject]`` and :func:`detections_to_kitti` turns LiDAR
+:func:`predict_split` runs any ``predict(frame) -> list[KittiObject]`` and
+:func:`detector.data.predictions.detections_to_kitti` turns LiDAR
 boxes + scores into such lines. ``torchrun --nproc_per_node=N -m workbench.evaluate ...`` shards the inference: every
 rank predicts its share of the frames and rank 0 scores the whole split.
 """
 
 from __future__ import annotations
 
+import io
+import os
 import sys
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
+import torch
+from tqdm.auto import tqdm
+
 from detector.cli import (
     ArgumentParser,
     UsageError,
     add_openpcdet_arguments,
+    add_set_argument,
     check_device,
     check_output_folder,
     parse,
     run_guarded,
     staged_output,
 )
-from detector.data.fov import model_points
 from detector.data.io import KittiObject, LabelError, atomic_write, write_label
 from detector.data.kitti import KittiDataset, KittiFrame
 from detector.data.predictions import detections_to_kitti, load_predictions
+from workbench.analysis import breakdown as bd
+from workbench.analysis.kitti_ap import KittiResult, evaluate_kitti
 from workbench.analysis.matching import EvalInputs, FrameRecord, build_inputs
+from workbench.analysis.paper import published_table
+from workbench.analysis.plots import plot_ap_vs_range, plot_pr_curves, plot_recall_vs_points
+from workbench.analysis.waymo_ap import WaymoResult, evaluate_waymo
+from workbench.session import DetectedFrame, detect_points, open_model
 
 if TYPE_CHECKING:
     import pandas as pd
-
-    from workbench.analysis.kitti_ap import KittiResult
-    from workbench.analysis.waymo_ap import WaymoResult
 
 __all__ = [
     "FIGURES",
     "Evaluation",
     "Predictor",
     "add_data_arguments",
+    "check_data_arguments",
+    "detector_predictor",
     "evaluate_split",
     "main",
     "predict_split",
@@ -96,8 +107,6 @@ def predict_split(
     ``predict`` takes a :class:`detector.data.kitti.KittiFrame` and returns result lines, e.g. built with
     :func:`detections_to_kitti` from the detector's LiDAR boxes. Every line must carry a score.
     """
-    from tqdm.auto import tqdm
-
     out = {}
     for frame_id in tqdm(ids, desc="predict", disable=None if progress else True, unit="frame"):
         objs = list(predict(dataset.frame(frame_id)))
@@ -107,6 +116,32 @@ def predict_split(
             write_label(Path(out_dir) / f"{frame_id}.txt", objs)
         out[frame_id] = objs
     return out
+
+
+NO_MODEL = "give --predictions, --checkpoint or --preset (there is no demo model in assets/models yet)"
+"""The error of a scoring tool asked to run the detector when there are no weights to run (no demo model yet)."""
+
+
+def detector_predictor(
+    model: Any, *, trace: bool = False, on_detect: Callable[[DetectedFrame], None] | None = None
+) -> Predictor:
+    """A :data:`Predictor` that runs ``model`` on a frame (:func:`workbench.session.detect_points`: the camera-FOV crop
+    of its data config, class names) and writes its detections as KITTI result lines (:func:`detections_to_kitti`).
+
+    ``on_detect`` sees each frame's :class:`~workbench.session.DetectedFrame` (named by its frame id; with its trace
+    when ``trace``), e.g. to keep the DADCS numbers of every line.
+    """
+
+    def predict(frame: KittiFrame) -> list[KittiObject]:
+        if frame.calib is None:
+            raise LabelError(f"frame {frame.frame_id}: no calibration file; predictions need one for the 2D box")
+        d = detect_points(model, frame.points, frame.calib, frame.files.points, trace=trace, name=frame.frame_id)
+        if on_detect is not None:
+            on_detect(d)
+        det = d.detections
+        return detections_to_kitti(det.boxes.cpu().numpy(), det.scores.cpu().numpy(), d.names, frame.calib)
+
+    return predict
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -147,14 +182,10 @@ def evaluate_split(
     info: dict[str, Any] | None = None,
 ) -> Evaluation:
     """Load ground truth and points of the frames, then compute every KITTI and Waymo-style cell."""
-    from workbench.analysis.breakdown import metrics_table
-    from workbench.analysis.kitti_ap import evaluate_kitti
-    from workbench.analysis.waymo_ap import evaluate_waymo
-
     inputs = build_inputs(_records(dataset, ids, predictions), progress=progress, total=len(ids))
     kitti = evaluate_kitti(inputs, metrics=("bbox", "bev", "3d"), progress=progress)
     waymo = evaluate_waymo(inputs, range_mode=range_mode, progress=progress)
-    table = metrics_table(kitti, waymo, include_2d=True)
+    table = bd.metrics_table(kitti, waymo, include_2d=True)
     return Evaluation(inputs, kitti, waymo, table, dict(info or {}))
 
 
@@ -174,17 +205,6 @@ _NOTE = (
 
 def _report(ev: Evaluation, figures: Sequence[str] = tuple(FIGURES)) -> str:
     """``report.md``; ``figures``: the PNG names (of :data:`FIGURES`) written beside it, the only ones it embeds."""
-    from workbench.analysis.breakdown import (
-        kitti_summary_table,
-        table_i,
-        table_kitti_val,
-        table_range,
-        to_markdown,
-        unknown_classes_note,
-        waymo_summary_table,
-    )
-    from workbench.analysis.paper import published_table
-
     info = ev.info
     ours = ev.table
     pub = published_table()
@@ -202,7 +222,7 @@ def _report(ev: Evaluation, figures: Sequence[str] = tuple(FIGURES)) -> str:
         f"- Frames without a prediction file (scored as no detections): {len(missing)}"
         + (": " + ", ".join(missing[:20]) + (" ..." if len(missing) > 20 else "") if missing else ""),
         "- Ground truth lines: " + ", ".join(f"{k} {v}" for k, v in counts.items()),
-        *([f"- {note}"] if (note := unknown_classes_note(inputs.unknown_classes)) else []),
+        *([f"- {note}"] if (note := bd.unknown_classes_note(inputs.unknown_classes)) else []),
         f"- Waymo-style range: centre distance `{info.get('range_mode')}` "
         "(`3d` = official Hypot3, `bev` = hypot(x, y)); Vehicle = KITTI Car",
         "",
@@ -210,7 +230,7 @@ def _report(ev: Evaluation, figures: Sequence[str] = tuple(FIGURES)) -> str:
         "",
         "## Waymo-style by object type (layout of the paper's Table I)",
         "",
-        to_markdown(table_i(ours, pub)),
+        bd.to_markdown(bd.table_i(ours, pub)),
         "",
     ]
     for cat, no in (("Car", "II"), ("Pedestrian", "III"), ("Cyclist", "IV")):
@@ -218,24 +238,24 @@ def _report(ev: Evaluation, figures: Sequence[str] = tuple(FIGURES)) -> str:
         lines += [
             f"## {name} by range, mAP/mAPH (layout of Table {no})",
             "",
-            to_markdown(table_range(ours, pub, cat)),
+            bd.to_markdown(bd.table_range(ours, pub, cat)),
             "",
         ]
     lines += [
         "## KITTI 3D AP R40, IoU 0.7 Car / 0.5 Cyclist (layout of the KITTI val table)",
         "",
-        to_markdown(table_kitti_val(ours, pub)),
+        bd.to_markdown(bd.table_kitti_val(ours, pub)),
         "",
         "## All KITTI metrics of this run",
         "",
         "R40 and R11, 2D (bbox, with DontCare regions), AOS (when the predictions carry alpha), BEV and 3D; IoU set "
         "`strict` = 0.7/0.5/0.5, `loose` = 0.5/0.25/0.25 for BEV/3D (the 2D loose set is the official 0.7/0.5/0.5).",
         "",
-        to_markdown(kitti_summary_table(ours)),
+        bd.to_markdown(bd.kitti_summary_table(ours)),
         "",
         "## All Waymo-style metrics of this run (AP/APH, number of ground-truth boxes)",
         "",
-        to_markdown(waymo_summary_table(ours)),
+        bd.to_markdown(bd.waymo_summary_table(ours)),
         "",
         "## Figures",
         "",
@@ -259,19 +279,12 @@ def _report(ev: Evaluation, figures: Sequence[str] = tuple(FIGURES)) -> str:
 
 def _render(ev: Evaluation, figures: bool) -> dict[str, bytes]:
     """Every output file in memory: ``report.md`` and the PNGs (``metrics.csv`` is written by its own writer)."""
-    import io
-
-    from workbench.analysis.breakdown import recall_by_points
-    from workbench.analysis.paper import published_table
-
     pngs: dict[str, bytes] = {}
     if figures:
-        from workbench.analysis.plots import plot_ap_vs_range, plot_pr_curves, plot_recall_vs_points
-
         for name, fig in (
             ("ap_vs_range.png", plot_ap_vs_range(ev.table, published_table())),
             ("pr_curves.png", plot_pr_curves(ev.kitti, ev.waymo)),
-            ("recall_vs_points.png", plot_recall_vs_points(recall_by_points(ev.waymo))),
+            ("recall_vs_points.png", plot_recall_vs_points(bd.recall_by_points(ev.waymo))),
         ):
             buf = io.BytesIO()
             fig.savefig(buf, format="png", dpi=110)
@@ -281,10 +294,8 @@ def _render(ev: Evaluation, figures: bool) -> dict[str, bytes]:
 
 def _write_files(ev: Evaluation, folder: Path, *, figures: bool) -> list[str]:
     """Render everything in memory, then write ``metrics.csv``, ``report.md`` and the PNGs into ``folder``."""
-    from workbench.analysis.breakdown import write_metrics_csv
-
     files = _render(ev, figures)
-    write_metrics_csv(ev.table, folder / "metrics.csv")
+    bd.write_metrics_csv(ev.table, folder / "metrics.csv")
     for name, data in files.items():
         with atomic_write(folder / name, "wb") as f:
             f.write(data)
@@ -321,7 +332,22 @@ def add_data_arguments(p: ArgumentParser) -> None:
     )
     src.add_argument("--preset", help="run the detector with a named preset (untrained weights)")
     add_openpcdet_arguments(p)
+    add_set_argument(p)
     p.add_argument("--device", default="cpu", help="device for the detector (cpu or cuda)")
+
+
+def check_data_arguments(args: Any) -> None:
+    """Checks of :func:`add_data_arguments`' options made before any work: the device when the detector runs here;
+    ``--set`` only then (it changes the detector's config; result files have none).
+
+    Raises:
+        UsageError: a bad ``--device``, or ``--set`` with ``--predictions``.
+    """
+    if args.predictions is not None:
+        if args.overrides:
+            raise UsageError("--set changes the detector's config: it needs the detector (not --predictions)")
+        return
+    check_device(args.device)
 
 
 def select_ids(args: Any, dataset: KittiDataset) -> list[str]:
@@ -375,8 +401,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     def body() -> int:
         out = check_output_folder(args.out)
         run_model = args.predictions is None
-        if run_model:
-            check_device(args.device)
+        check_data_arguments(args)
         dataset = KittiDataset(args.data, args.split)
         split_frames = len(dataset.ids)
         ids = select_ids(args, dataset)
@@ -420,8 +445,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _world() -> tuple[int, int]:
     """``(world size, rank)`` of a ``torchrun`` launch; ``(1, 0)`` otherwise."""
-    import os
-
     return int(os.environ.get("WORLD_SIZE", "1")), int(os.environ.get("RANK", "0"))
 
 
@@ -432,12 +455,6 @@ def _run_detector(args: Any, dataset: KittiDataset, ids: Sequence[str], pred_dir
     ``pred_dir`` (its staging folder, sent to the other ranks, which pass None), and rank 0 scores once all ranks are
     done (gloo barrier; the result files are the gathered output).
     """
-    import torch
-
-    from workbench.inspect import DEMO_CHECKPOINT, resolve_model
-
-    if args.checkpoint is None and args.preset is None and not DEMO_CHECKPOINT.is_file():
-        raise UsageError("give --predictions, --checkpoint or --preset (there is no demo model in assets/models yet)")
     world, rank = _world()
     if world > 1:
         if not torch.distributed.is_initialized():
@@ -446,18 +463,17 @@ def _run_detector(args: Any, dataset: KittiDataset, ids: Sequence[str], pred_dir
         torch.distributed.broadcast_object_list(shared, src=0)
         pred_dir = Path(shared[0])
     assert pred_dir is not None
-    model, warning = resolve_model(args.checkpoint, args.preset, args.device, args.openpcdet_cfg, args.cfg_root)
-    if warning and rank == 0:
-        print(f"{PROG}: warning: {warning}", file=sys.stderr)
-    names = model.cfg.class_names
-
-    def predict(frame: Any) -> list[KittiObject]:
-        if frame.calib is None:
-            raise LabelError(f"frame {frame.frame_id}: no calibration file; predictions need one for the 2D box")
-        det = model.detect(model_points(frame.points, frame.calib, frame.files.points, model.cfg.data)[0]).detections
-        labels = [names[int(k) - 1] for k in det.labels.tolist()]
-        return detections_to_kitti(det.boxes.cpu().numpy(), det.scores.cpu().numpy(), labels, frame.calib)
-
+    model = open_model(
+        args.checkpoint,
+        args.preset,
+        device=args.device,
+        openpcdet_cfg=args.openpcdet_cfg,
+        cfg_root=args.cfg_root,
+        warn_prefix=f"{PROG}: warning: " if rank == 0 else "",
+        no_demo=NO_MODEL,
+        overrides=args.overrides,
+    )
+    predict = detector_predictor(model)
     predict_split(dataset, list(ids)[rank::world], predict, out_dir=pred_dir, progress=not args.quiet and rank == 0)
     if world > 1:
         torch.distributed.barrier()

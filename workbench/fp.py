@@ -52,14 +52,12 @@ from detector.boxes import corners_bev
 from detector.cli import (
     ArgumentParser,
     UsageError,
-    check_device,
     check_output_file,
     check_output_folder,
     parse,
     run_guarded,
     staged_output,
 )
-from detector.data.fov import model_points
 from detector.data.io import Calibration, KittiObject, LabelError, atomic_write
 from detector.data.kitti import KittiDataset, KittiFrame, labels_to_lidar
 from detector.data.predictions import load_predictions
@@ -76,9 +74,9 @@ from workbench.analysis.false_positives import (
     miss_table,
     unknown_class_counts,
 )
-from workbench.evaluate import add_data_arguments, select_ids
-from workbench.inspect import DEMO_CHECKPOINT, resolve_model
+from workbench.evaluate import NO_MODEL, add_data_arguments, check_data_arguments, select_ids
 from workbench.rerun_log import STATUS_COLORS, boxes3d, log_static
+from workbench.session import detect_points, open_model
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -125,26 +123,16 @@ def _labelled(dataset: KittiDataset, frame_id: str) -> tuple[KittiFrame, tuple[K
     return frame, frame.objects, frame.calib
 
 
-def _load_model(args: Any) -> Any:
-    """The detector of ``--checkpoint`` / ``--preset`` / the demo model (a warning on stderr when it falls back)."""
-    if args.checkpoint is None and args.preset is None and not DEMO_CHECKPOINT.is_file():
-        raise UsageError("give --predictions, --checkpoint or --preset (there is no demo model in assets/models yet)")
-    model, warning = resolve_model(args.checkpoint, args.preset, args.device, args.openpcdet_cfg, args.cfg_root)
-    if warning:
-        print(f"{PROG}: warning: {warning}", file=sys.stderr)
-    return model
-
-
 def _detected_frames(model: Any, dataset: KittiDataset, ids: Sequence[str]) -> Iterator[FrameDetections]:
     """Run the detector in memory with its trace, one frame at a time: its detections (LiDAR boxes, scores, names)
     and the DADCS numbers of each go straight into :class:`FrameDetections`; only the labels are read from disk."""
     for frame_id in ids:
         frame, objects, calib = _labelled(dataset, frame_id)
-        out = model.detect(model_points(frame.points, calib, frame.files.points, model.cfg.data)[0], trace=True)
+        d = detect_points(model, frame.points, calib, frame.files.points, trace=True, name=frame_id)
         gt = labels_to_lidar(objects, calib, where=str(frame.files.label or frame_id))
-        density = out.trace.density if out.trace is not None else None
+        density = d.output.trace.density if d.output.trace is not None else None
         yield FrameDetections.from_detections(
-            frame_id, gt.boxes, gt.names, out.detections, model.cfg.class_names, density=density, points=frame.points
+            frame_id, gt.boxes, gt.names, d.detections, model.cfg.class_names, density=density, points=frame.points
         )
 
 
@@ -345,8 +333,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         rrd = Path(args.rerun_save) if args.rerun_save else None
         if rrd is not None:
             _check_rerun_save(rrd, out)
-        if args.predictions is None:
-            check_device(args.device)
+        check_data_arguments(args)
         dataset = KittiDataset(args.data, args.split)
         ids = select_ids(args, dataset)
         config = ErrorConfig(
@@ -362,7 +349,17 @@ def main(argv: Sequence[str] | None = None) -> int:
             inputs = _read_frames(dataset, ids, preds)
         else:
             source = f"detector run here ({args.checkpoint or args.preset or 'demo model'})"
-            inputs = _detected_frames(_load_model(args), dataset, ids)
+            model = open_model(
+                args.checkpoint,
+                args.preset,
+                device=args.device,
+                openpcdet_cfg=args.openpcdet_cfg,
+                cfg_root=args.cfg_root,
+                warn_prefix=f"{PROG}: warning: ",
+                no_demo=NO_MODEL,
+                overrides=args.overrides,
+            )
+            inputs = _detected_frames(model, dataset, ids)
         frames = attribute_frames(inputs, config, progress=not args.quiet, total=len(ids))
         fps = false_positive_table(frames, config)
         misses = miss_table(frames)

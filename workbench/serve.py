@@ -16,8 +16,9 @@ import sys
 import threading
 from collections.abc import Sequence
 
-from detector.cli import ArgumentParser, UsageError, add_openpcdet_arguments, check_device, parse
-from workbench.process import exposure_warning, parse_host, resolve_port, run_cli, shielded
+from detector.cli import ArgumentParser, UsageError, add_openpcdet_arguments, add_set_argument, check_device, parse
+from workbench.process import exposure_warning, host_port, parse_host, resolve_port, run_cli, shielded
+from workbench.viser_app import serve
 
 __all__ = ["build_parser", "main"]
 
@@ -34,6 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--preset", help="a preset: untrained weights, or with --checkpoint the architecture to load into")
     add_openpcdet_arguments(p)
+    add_set_argument(p)
     p.add_argument("--predictions", help="folder of KITTI result files <id>.txt for the false-positive browser")
     p.add_argument("--split", default="val", help="ImageSets split of a dataset root (default val; all = every frame)")
     p.add_argument("--host", default="127.0.0.1", help="address to bind, IPv4 or IPv6 (default 127.0.0.1)")
@@ -51,8 +53,6 @@ def main(argv: Sequence[str] | None = None, *, stop: threading.Event | None = No
 
 
 def _run(args: argparse.Namespace, stop: threading.Event | None) -> int:
-    from workbench.viser_app import serve
-
     # every check that needs neither the frames nor the model comes first, and the address is bound once to see
     host = parse_host(args.host)
     check_device(args.device)
@@ -69,6 +69,7 @@ def _run(args: argparse.Namespace, stop: threading.Event | None) -> int:
             preset=args.preset,
             openpcdet_cfg=args.openpcdet_cfg,
             cfg_root=args.cfg_root,
+            overrides=args.overrides,
             predictions=args.predictions,
             host=host,
             port=port,
@@ -79,8 +80,7 @@ def _run(args: argparse.Namespace, stop: threading.Event | None) -> int:
     except OSError as e:
         raise UsageError(f"cannot serve on {host}:{args.port} ({e.strerror or e})") from None
     try:
-        bound = f"[{host}]:{app.server.get_port()}" if ":" in host else f"{host}:{app.server.get_port()}"
-        note = f"bound to {bound}; Ctrl-C to stop" if warning else "Ctrl-C to stop"
+        note = f"bound to {host_port(host, app.server.get_port())}; Ctrl-C to stop" if warning else "Ctrl-C to stop"
         print(f"serving the workbench at {app.url}  ({note})", flush=True)
         done = stop or threading.Event()
         while not done.wait(timeout=1.0):  # sleeps; wakes once a second so Ctrl-C is handled promptly

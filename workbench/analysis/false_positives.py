@@ -187,11 +187,6 @@ class FrameDetections:
         return cls(frame_id, g.boxes, g.names, d.boxes, d.names, scores, points)
 
 
-#: Kept for ``workbench/viser_app.py`` (refactored on another branch) until it uses :class:`FrameDetections`; not the
-#: viewer's ``workbench.inspect.FrameInput`` (files of a frame). Remove once no caller uses it.
-FrameInput = FrameDetections
-
-
 @dataclass(frozen=True, eq=False)
 class FrameErrors:
     """The attribution of one frame (detections of non-evaluated classes already dropped)."""
