@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
 from detector.cli import ArgumentParser, add_set_argument, parse
 from detector.config import PRESETS, ConfigError, apply_overrides, preset
+from workbench.evaluate import main as evaluate_main
 
 
 def test_overrides_set_nested_fields_and_leave_the_rest() -> None:
@@ -88,3 +90,51 @@ def test_set_argument_is_repeatable() -> None:
         "head.score_thresh=0.05",
         "name=x",
     ]
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# on the command line
+# ----------------------------------------------------------------------------------------------------------------------
+
+REPO = Path(__file__).resolve().parents[1]
+DATA = REPO / "assets" / "kitti_sim"
+MODEL = REPO / "assets" / "models" / "voxel_rcnn_lite.safetensors"
+
+
+def _scores(out: Path) -> list[float]:
+    lines = [ln.split() for p in sorted((out / "predictions").glob("*.txt")) for ln in p.read_text().splitlines()]
+    return [float(f[15]) for f in lines]
+
+
+def test_evaluate_set_lowers_the_score_threshold(tmp_path: Path) -> None:
+    base = [*("--data", DATA, "--split", "val", "--checkpoint", MODEL), "--no-figures", "--quiet"]
+    base = [str(a) for a in base]
+    assert evaluate_main([*base, "--out", str(tmp_path / "default")]) == 0
+    assert evaluate_main([*base, "--out", str(tmp_path / "low"), "--set", "head.score_thresh=0.05"]) == 0
+    default, low = _scores(tmp_path / "default"), _scores(tmp_path / "low")
+    assert default and min(default) >= 0.3  # the checkpoint's own threshold
+    assert min(low) < 0.3 and len(low) > len(default)
+    assert set(default) <= set(low)  # the same detections and more below the old threshold
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--set", "head.score_thres=0.05"], "unknown field 'score_thres'"),
+        (["--set", "head.shared_fc=[64, 64]"], "the weights do not fit"),
+        (["--set", "head.score_thresh=0.05", "--predictions", "PRED"], "--set changes the detector's config"),
+    ],
+    ids=["unknown-field", "changes-shape", "with-predictions"],
+)
+def test_evaluate_bad_set_exits_2_naming_it(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], extra: list[str], message: str
+) -> None:
+    (tmp_path / "PRED").mkdir()
+    extra = [str(tmp_path / "PRED") if a == "PRED" else a for a in extra]
+    if "--predictions" not in extra:
+        extra = ["--checkpoint", str(MODEL), *extra]
+    out = tmp_path / "out"
+    assert evaluate_main(["--data", str(DATA), "--out", str(out), "--quiet", *extra]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
+    assert not out.exists()
