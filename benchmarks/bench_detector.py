@@ -28,6 +28,9 @@ from pathlib import Path
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+from detector.checkpoint import load_model
+from detector.data.io import atomic_write, read_points
+
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_FRAME = REPO / "assets" / "kitti_sim" / "training" / "velodyne" / "000000.bin"
 STAGE_MODULES = {
@@ -41,8 +44,6 @@ STAGE_MODULES = {
 
 
 def load_points(path: Path) -> torch.Tensor:
-    from detector.data.io import read_points
-
     return torch.from_numpy(read_points(path).points)
 
 
@@ -60,8 +61,6 @@ def matmul_gflops(repeat: int = 5) -> float:
 
 def measure(name: str, frame: Path, repeat: int) -> dict:
     """Timings, FLOPs and peak RSS of one preset (run in a fresh process for the memory number)."""
-    from detector import load_model
-
     points = load_points(frame)
     torch.manual_seed(0)
     model = load_model(name)
@@ -160,13 +159,18 @@ def main() -> None:
     if not args.no_spconv:
         # the VoxelBackBone8x stack, pure torch vs spconv's CPU build at one thread (where spconv imports), same run
         print("\nsparse convolution, 1 thread (benchmarks/bench_sparse_conv.py):")
-        cmd = [sys.executable, str(Path(__file__).with_name("bench_sparse_conv.py")), "--threads", "1", "--iters", "3",
-               "--no-queries"]
+        cmd = [
+            sys.executable,
+            str(Path(__file__).with_name("bench_sparse_conv.py")),
+            "--threads",
+            "1",
+            "--iters",
+            "3",
+            "--no-queries",
+        ]
         out = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO)
         print(out.stdout.strip() or out.stderr.strip().splitlines()[-1])
     if args.json:
-        from detector.data.io import atomic_write
-
         with atomic_write(args.json) as f:
             json.dump({"threads": args.threads, "frame": str(args.frame), "results": results}, f, indent=1)
         print(f"\nwrote {args.json}")

@@ -29,7 +29,7 @@ ASSET = REPO / "assets" / "kitti_sim" / "training" / "velodyne" / "000000.bin"
 
 
 def drawn_fraction(png: bytes) -> float:
-    from PIL import Image
+    from PIL import Image  # pillow comes with matplotlib; only the screenshot step needs it
 
     img = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), dtype=np.int16)
     background = np.median(img.reshape(-1, 3), axis=0)
@@ -42,7 +42,7 @@ def main() -> None:
     parser.add_argument("--preset", default="pop_rcnn_v_lite")
     parser.add_argument("--timeout", type=float, default=120.0)
     args = parser.parse_args()
-    from playwright.sync_api import sync_playwright
+    from playwright.sync_api import sync_playwright  # optional dev dependency (a browser driver)
 
     points = read_points(args.frame).points
     torch.manual_seed(0)

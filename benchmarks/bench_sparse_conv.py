@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import nn
+from torch.profiler import profile
 
 from detector.ops.interpolate import three_nn_interpolate
 from detector.ops.sparse_conv import (
@@ -188,8 +189,8 @@ def site_stats(x: SparseTensor, model: TorchStack) -> str:
 def spconv_stack(model: TorchStack, spconv_path: str):
     if spconv_path not in sys.path:
         sys.path.append(spconv_path)  # appended: the venv's torch/numpy keep priority
-    import spconv.pytorch as spconv
-    import spconv.pytorch.ops as spops
+    import spconv.pytorch as spconv  # optional: the comparison runs only where spconv is installed
+    import spconv.pytorch.ops as spops  # optional, as above
 
     spops.get_current_stream = lambda: 0  # DETECTOR.md §4.1: backward calls it unguarded on CPU torch
     layers = nn.ModuleDict()
@@ -375,8 +376,6 @@ def main(argv: list[str] | None = None) -> None:
     print(f"\npeak RSS after the first thread setting (pure torch{' and spconv' if sp_fns else ''}): {rss:.0f} MB")
     if args.profile:
         torch.set_num_threads(1)
-        from torch.profiler import profile
-
         with profile() as prof:
             fwd_bwd()
         print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=15))

@@ -75,7 +75,7 @@ from workbench.analysis.false_positives import (
     unknown_class_counts,
 )
 from workbench.evaluate import NO_MODEL, add_data_arguments, check_data_arguments, select_ids
-from workbench.rerun_log import STATUS_COLORS, boxes3d, log_static
+from workbench.scene import STATUS_COLORS
 from workbench.session import detect_points, open_model
 
 if TYPE_CHECKING:
@@ -279,6 +279,8 @@ def _log_rerun(
 ) -> None:
     """One ``fp`` step per listed row, written to ``path`` (a staged file: the caller moves it into place)."""
     import rerun as rr  # optional heavy dependency: only --rerun-save loads the Rerun SDK
+
+    from workbench.rerun_log import boxes3d, log_static  # the Rerun adapter: only with --rerun-save, as above
 
     rec = rr.RecordingStream("pop_rcnn_workbench", recording_id=recording_id or f"fp-{path.stem}")
     rec.save(str(path))

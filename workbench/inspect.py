@@ -35,8 +35,9 @@ import tempfile
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
 
+import rerun as rr
+import rerun.blueprint as rrb
 from tqdm.auto import tqdm
 
 from detector.cli import (
@@ -75,10 +76,6 @@ from workbench.session import (
     resolve_frames,
     resolve_model,
 )
-
-if TYPE_CHECKING:
-    import rerun as rr
-    import rerun.blueprint as rrb
 
 __all__ = [
     "DEMO_CHECKPOINT",
@@ -285,8 +282,6 @@ def _log_frames(args: argparse.Namespace, rec: rr.RecordingStream, session: Sess
 
 
 def _run(args: argparse.Namespace) -> int:
-    import rerun as rr  # optional heavy dependency: only a run that logs needs the Rerun SDK
-
     _check_args(args)
     rois = _rois_arg(args.rois)
     frames = _checked_frames(args)

@@ -25,15 +25,17 @@ What is drawn (colours, sizes, labels) is decided once, viewer-neutrally, by :cl
 module only turns its layers into Rerun archetypes: :func:`log_view` logs a whole view through the small ``log_*``
 functions (points, boxes, images, DADCS table, stats, summary), :func:`log_trace` builds the view of a trace first.
 All logging goes through an explicit ``rerun.RecordingStream`` (never the global one); one batched ``Boxes3D`` per set;
-frames sit on the ``frame`` sequence timeline. Rerun is imported lazily, inside these functions.
+frames sit on the ``frame`` sequence timeline.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, Literal
+from typing import Literal
 
 import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
 import torch
 
 from detector.boxes import boxes_to_rerun
@@ -53,10 +55,6 @@ from workbench.scene import (
     select_rois,
 )
 from workbench.session import FrameLabels
-
-if TYPE_CHECKING:
-    import rerun as rr
-    import rerun.blueprint as rrb
 
 __all__ = [
     "CLASS_COLORS",
@@ -100,8 +98,6 @@ ENTITY_PATHS = (
 
 def log_static(rec: rr.RecordingStream, class_names: Sequence[str]) -> None:
     """Coordinate convention and class annotation context, once per recording."""
-    import rerun as rr  # optional heavy dependency of the Rerun adapter
-
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     infos = [rr.AnnotationInfo(id=i + 1, label=name, color=class_color(name)) for i, name in enumerate(class_names)]
     rec.log("world", rr.AnnotationContext(infos), static=True)
@@ -117,8 +113,6 @@ def boxes3d(
     show_labels: bool | None = None,
 ) -> rr.Boxes3D:
     """One batched Rerun ``Boxes3D`` (major wireframe) of (N, 7) boxes, via :func:`detector.boxes.boxes_to_rerun`."""
-    import rerun as rr  # optional heavy dependency of the Rerun adapter
-
     b = torch.as_tensor(np.asarray(boxes) if not isinstance(boxes, torch.Tensor) else boxes).reshape(-1, 7)
     centers, half, quat = boxes_to_rerun(b)
     return rr.Boxes3D(
@@ -136,8 +130,6 @@ def boxes3d(
 
 def log_points(rec: rr.RecordingStream, layer: PointLayer, root: str = "world") -> int:
     """``root/<layer>`` as ``Points3D`` (radius = half the layer's point size); returns the points logged."""
-    import rerun as rr  # optional heavy dependency of the Rerun adapter
-
     rec.log(f"{root}/{layer.name}", rr.Points3D(layer.positions, colors=layer.colors, radii=layer.size / 2))
     return len(layer)
 
@@ -160,15 +152,11 @@ def log_boxes(rec: rr.RecordingStream, layer: BoxLayer, root: str = "world") -> 
 
 def log_image(rec: rr.RecordingStream, layer: ImageLayer) -> int:
     """``<layer>`` (``bev/...``) as an ``Image``; returns 1."""
-    import rerun as rr  # optional heavy dependency of the Rerun adapter
-
     rec.log(layer.name, rr.Image(layer.image))
     return 1
 
 
 def _markdown(rec: rr.RecordingStream, path: str, lines: Sequence[str]) -> int:
-    import rerun as rr  # optional heavy dependency of the Rerun adapter
-
     rec.log(path, rr.TextDocument("\n".join(lines), media_type=rr.MediaType.MARKDOWN))
     return 1
 
@@ -190,8 +178,6 @@ def log_dadcs(rec: rr.RecordingStream, view: FrameView) -> int:
 
 def log_stats(rec: rr.RecordingStream, view: FrameView) -> None:
     """``stats/time/<stage>`` (seconds) and ``stats/count/<what>`` as scalars."""
-    import rerun as rr  # optional heavy dependency of the Rerun adapter
-
     for stage, sec in view.timings.items():
         rec.log(f"stats/time/{stage}", rr.Scalars(sec))
     counts = (
@@ -277,8 +263,6 @@ def log_trace(
 def default_blueprint() -> rrb.Blueprint:
     """Tabs of 3D views (detections with the grid pyramid, backbone levels, proposals, everything) on the left; BEV
     images, the DADCS table / summary and the stage times on the right."""
-    import rerun.blueprint as rrb  # optional heavy dependency of the Rerun adapter
-
     detections = [
         "+ world/points",
         "+ world/detections",
