@@ -20,7 +20,7 @@ import rerun as rr
 import torch
 
 from detector.data.io import read_points
-from detector.model import load_model
+from detector.checkpoint import load_model
 from workbench.rerun_log import default_blueprint, log_static, log_trace
 from workbench.session import DEMO_CHECKPOINT
 

@@ -21,8 +21,8 @@ visible warning.
 
 This module only parses arguments: frames, model and labels come from :mod:`workbench.session`, what a frame looks like
 from :class:`workbench.scene.FrameView`, the Rerun entities from :mod:`workbench.rerun_log`, the viewer processes from
-:mod:`workbench.process`. The session names it used to define (``resolve_frames``, ``resolve_model``, ...) are
-re-exported here.
+:mod:`workbench.process` (the session names it used to define, ``resolve_frames``, ``resolve_model``, ..., live in
+:mod:`workbench.session` now).
 """
 
 from __future__ import annotations
@@ -65,30 +65,9 @@ from workbench.process import (
 )
 from workbench.rerun_log import default_blueprint, log_static, log_view
 from workbench.scene import FrameView
-from workbench.session import (
-    DEMO_CHECKPOINT,
-    DEMO_MODELS,
-    FrameInput,
-    Session,
-    frame_labels,
-    load_demo_model,
-    open_model,
-    resolve_frames,
-    resolve_model,
-)
+from workbench.session import FrameInput, Session, open_model, resolve_frames
 
-__all__ = [
-    "DEMO_CHECKPOINT",
-    "DEMO_MODELS",
-    "FrameInput",
-    "build_parser",
-    "frame_labels",
-    "load_demo_model",
-    "main",
-    "resolve_frames",
-    "resolve_model",
-    "vulkan_available",
-]
+__all__ = ["build_parser", "main"]
 
 PROG = "python -m workbench.inspect"
 FLUSH_TIMEOUT_S = 120.0
