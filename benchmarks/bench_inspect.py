@@ -19,8 +19,8 @@ from pathlib import Path
 import rerun as rr
 import torch
 
-from detector.data.io import read_points
 from detector.checkpoint import load_model
+from detector.data.io import read_points
 from workbench.rerun_log import default_blueprint, log_static, log_trace
 from workbench.session import DEMO_CHECKPOINT
 

@@ -43,8 +43,6 @@ from tqdm.auto import tqdm
 from detector.cli import (
     ArgumentParser,
     UsageError,
-    add_openpcdet_arguments,
-    add_set_argument,
     check_device,
     check_output_folder,
     parse,
@@ -60,7 +58,7 @@ from workbench.analysis.matching import EvalInputs, FrameRecord, build_inputs
 from workbench.analysis.paper import published_table
 from workbench.analysis.plots import plot_ap_vs_range, plot_pr_curves, plot_recall_vs_points
 from workbench.analysis.waymo_ap import WaymoResult, evaluate_waymo
-from workbench.session import DetectedFrame, detect_points, open_model
+from workbench.session import DetectedFrame, add_model_arguments, detect_points, open_model_from_args
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -326,14 +324,7 @@ def add_data_arguments(p: ArgumentParser) -> None:
     p.add_argument("--split", default="val", help="ImageSets split name, or 'all' (default: val)")
     src = p.add_mutually_exclusive_group()
     src.add_argument("--predictions", help="folder of KITTI result files <id>.txt (16 fields, score last)")
-    src.add_argument(
-        "--checkpoint",
-        help="run the detector from this checkpoint: .safetensors, or an OpenPCDet .pth (default: the demo model)",
-    )
-    src.add_argument("--preset", help="run the detector with a named preset (untrained weights)")
-    add_openpcdet_arguments(p)
-    add_set_argument(p)
-    p.add_argument("--device", default="cpu", help="device for the detector (cpu or cuda)")
+    add_model_arguments(p, src)
 
 
 def check_data_arguments(args: Any) -> None:
@@ -463,16 +454,7 @@ def _run_detector(args: Any, dataset: KittiDataset, ids: Sequence[str], pred_dir
         torch.distributed.broadcast_object_list(shared, src=0)
         pred_dir = Path(shared[0])
     assert pred_dir is not None
-    model = open_model(
-        args.checkpoint,
-        args.preset,
-        device=args.device,
-        openpcdet_cfg=args.openpcdet_cfg,
-        cfg_root=args.cfg_root,
-        warn_prefix=f"{PROG}: warning: " if rank == 0 else "",
-        no_demo=NO_MODEL,
-        overrides=args.overrides,
-    )
+    model = open_model_from_args(args, warn_prefix=f"{PROG}: warning: " if rank == 0 else "", no_demo=NO_MODEL)
     predict = detector_predictor(model)
     predict_split(dataset, list(ids)[rank::world], predict, out_dir=pred_dir, progress=not args.quiet and rank == 0)
     if world > 1:

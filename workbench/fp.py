@@ -76,7 +76,7 @@ from workbench.analysis.false_positives import (
 )
 from workbench.evaluate import NO_MODEL, add_data_arguments, check_data_arguments, select_ids
 from workbench.scene import STATUS_COLORS
-from workbench.session import detect_points, open_model
+from workbench.session import detect_points, open_model_from_args
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -351,16 +351,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             inputs = _read_frames(dataset, ids, preds)
         else:
             source = f"detector run here ({args.checkpoint or args.preset or 'demo model'})"
-            model = open_model(
-                args.checkpoint,
-                args.preset,
-                device=args.device,
-                openpcdet_cfg=args.openpcdet_cfg,
-                cfg_root=args.cfg_root,
-                warn_prefix=f"{PROG}: warning: ",
-                no_demo=NO_MODEL,
-                overrides=args.overrides,
-            )
+            model = open_model_from_args(args, warn_prefix=f"{PROG}: warning: ", no_demo=NO_MODEL)
             inputs = _detected_frames(model, dataset, ids)
         frames = attribute_frames(inputs, config, progress=not args.quiet, total=len(ids))
         fps = false_positive_table(frames, config)

@@ -43,8 +43,6 @@ from tqdm.auto import tqdm
 from detector.cli import (
     ArgumentParser,
     UsageError,
-    add_openpcdet_arguments,
-    add_set_argument,
     check_device,
     check_output_file,
     parse,
@@ -65,7 +63,7 @@ from workbench.process import (
 )
 from workbench.rerun_log import default_blueprint, log_static, log_view
 from workbench.scene import FrameView
-from workbench.session import FrameInput, Session, open_model, resolve_frames
+from workbench.session import FrameInput, Session, add_model_arguments, open_model_from_args, resolve_frames
 
 __all__ = ["build_parser", "main"]
 
@@ -90,13 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--ids", nargs="+", help="frame ids of a dataset root or folder")
     p.add_argument("--max-frames", type=int, default=None, help="inspect at most this many frames (1 or more)")
-    p.add_argument(
-        "--checkpoint",
-        help="a .safetensors checkpoint, or an OpenPCDet .pth with --openpcdet-cfg (default: the demo model)",
-    )
-    p.add_argument("--preset", help="a preset: untrained weights, or with --checkpoint the architecture to load into")
-    add_openpcdet_arguments(p)
-    add_set_argument(p)
+    add_model_arguments(p)
     out = p.add_mutually_exclusive_group()
     out.add_argument("--rerun-save", metavar="OUT.rrd", help="write a recording (default: <frame>.rrd here)")
     out.add_argument("--rerun-spawn", action="store_true", help="stream to a native viewer started on a free port")
@@ -117,7 +109,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--color-points-by", choices=("intensity", "height"), default="intensity")
     p.add_argument("--color-sparse-by", choices=("pca", "norm"), default="pca")
     p.add_argument("--color-grid-by", choices=("norm", "level"), default="norm", help="POP-Pool grid point colours")
-    p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
     return p
 
 
@@ -269,14 +260,7 @@ def _run(args: argparse.Namespace) -> int:
         save_path = check_output_file(
             Path(args.rerun_save) if args.rerun_save else Path.cwd() / f"{frames[0].name}.rrd", "--rerun-save"
         )
-    model = open_model(
-        args.checkpoint,
-        args.preset,
-        device=args.device,
-        openpcdet_cfg=args.openpcdet_cfg,
-        cfg_root=args.cfg_root,
-        overrides=args.overrides,
-    )
+    model = open_model_from_args(args)
     session = Session(tuple(frames), model)
     max_rois = int(model.cfg.rpn.nms_test.post_max)
     if isinstance(rois, list) and max(rois) >= max_rois:

@@ -16,8 +16,9 @@ import sys
 import threading
 from collections.abc import Sequence
 
-from detector.cli import ArgumentParser, UsageError, add_openpcdet_arguments, add_set_argument, check_device, parse
+from detector.cli import ArgumentParser, UsageError, check_device, parse
 from workbench.process import exposure_warning, host_port, parse_host, resolve_port, run_cli, shielded
+from workbench.session import add_model_arguments
 from workbench.viser_app import serve
 
 __all__ = ["build_parser", "main"]
@@ -29,19 +30,12 @@ def build_parser() -> argparse.ArgumentParser:
     """The command-line interface."""
     p = ArgumentParser(prog=PROG, description="Serve the POP-RCNN workbench (viser) in the browser.")
     p.add_argument("frame", help="point file, folder of point files, or KITTI dataset root")
-    p.add_argument(
-        "--checkpoint",
-        help="a .safetensors checkpoint, or an OpenPCDet .pth with --openpcdet-cfg (default: the demo model)",
-    )
-    p.add_argument("--preset", help="a preset: untrained weights, or with --checkpoint the architecture to load into")
-    add_openpcdet_arguments(p)
-    add_set_argument(p)
+    add_model_arguments(p)
     p.add_argument("--predictions", help="folder of KITTI result files <id>.txt for the false-positive browser")
     p.add_argument("--split", default="val", help="ImageSets split of a dataset root (default val; all = every frame)")
     p.add_argument("--host", default="127.0.0.1", help="address to bind, IPv4 or IPv6 (default 127.0.0.1)")
     p.add_argument("--port", default="auto", help="port ('auto' = a free one)")
     p.add_argument("--max-points", type=int, default=120_000, help="input points shown per frame at most")
-    p.add_argument("--device", default="cpu", help="cpu or cuda")
     return p
 
 

@@ -18,6 +18,7 @@
 
 from __future__ import annotations
 
+import argparse
 import os
 import sys
 import warnings
@@ -35,7 +36,7 @@ from detector.checkpoint import (
     read_checkpoint_config,
     with_overrides,
 )
-from detector.cli import UsageError
+from detector.cli import UsageError, add_openpcdet_arguments, add_set_argument
 from detector.config import preset
 from detector.data.fov import model_points
 from detector.data.io import Calibration, read_calib, read_label, read_points
@@ -54,12 +55,14 @@ __all__ = [
     "FrameInput",
     "FrameLabels",
     "Session",
+    "add_model_arguments",
     "detect_frame",
     "detect_points",
     "frame_labels",
     "load_demo_model",
     "match_labels",
     "open_model",
+    "open_model_from_args",
     "resolve_frames",
     "resolve_model",
 ]
@@ -219,6 +222,36 @@ def open_model(
     if warning and warn_prefix:
         print(f"{warn_prefix}{warning}", file=sys.stderr)
     return model
+
+
+def add_model_arguments(p: argparse.ArgumentParser, group: argparse._ActionsContainer | None = None) -> None:
+    """The model options of every tool that runs the detector: ``--checkpoint`` and ``--preset`` (added to ``group``
+    when given, e.g. beside ``--predictions`` in a mutually exclusive group, which also keeps them apart),
+    ``--openpcdet-cfg``/``--cfg-root``, ``--set`` and ``--device``; :func:`open_model_from_args` reads them."""
+    g = p if group is None else group
+    g.add_argument(
+        "--checkpoint",
+        help="a .safetensors checkpoint, or an OpenPCDet .pth with --openpcdet-cfg (default: the demo model)",
+    )
+    with_checkpoint = "" if group is not None else ", or with --checkpoint the architecture to load into"
+    g.add_argument("--preset", help=f"a detector preset: untrained weights{with_checkpoint}")
+    add_openpcdet_arguments(p)
+    add_set_argument(p)
+    p.add_argument("--device", default="cpu", help="where the detector runs: cpu, cuda or cuda:N (default cpu)")
+
+
+def open_model_from_args(args: argparse.Namespace, **kwargs: Any) -> PopRcnn:
+    """:func:`open_model` of the options that :func:`add_model_arguments` added (``kwargs``: ``warn_prefix``,
+    ``no_demo``)."""
+    return open_model(
+        args.checkpoint,
+        args.preset,
+        device=args.device,
+        openpcdet_cfg=args.openpcdet_cfg,
+        cfg_root=args.cfg_root,
+        overrides=args.overrides,
+        **kwargs,
+    )
 
 
 def load_demo_model(name: str = DEFAULT_PRESET, *, device: str = "cpu") -> PopRcnn:
