@@ -378,6 +378,7 @@ def test_cli_detector_path_adds_dadcs_columns(tmp_path: Path, monkeypatch: pytes
     import torch
 
     import workbench.fp
+    import workbench.session
     from detector.config import DataConfig
 
     make_split(tmp_path)
@@ -397,7 +398,7 @@ def test_cli_detector_path_adds_dadcs_columns(tmp_path: Path, monkeypatch: pytes
             )
             return types.SimpleNamespace(detections=det, trace=types.SimpleNamespace(density=density))
 
-    monkeypatch.setattr(workbench.fp, "resolve_model", lambda *a: (FakeModel(), None))
+    monkeypatch.setattr(workbench.session, "resolve_model", lambda *a, **k: (FakeModel(), None))
     out = tmp_path / "out"
     argv = ["--data", str(tmp_path / "data"), "--preset", "x", "--out", str(out), "--quiet", "--no-figures"]
     assert main([*argv, "--ids", "000000"]) == 0
