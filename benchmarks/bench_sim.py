@@ -32,7 +32,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     import torch
 
-    from detector.data.sim.dataset import dataset_preset, simulate_frame, write_frame
+    from detector.data.sim.dataset import dataset_preset, simulate_frame
+    from detector.data.sim.writer import write_frame
 
     try:
         cfg = dataset_preset(args.preset)

@@ -41,7 +41,7 @@ def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="module")
 def kitti_frame(tmp_path_factory: pytest.TempPathFactory, sim_frame) -> Path:
     """A simulated frame written in KITTI layout (points, labels, calibration, side file)."""
-    from detector.data.sim.dataset import write_frame
+    from detector.data.sim.writer import write_frame
 
     root = tmp_path_factory.mktemp("kitti")
     write_frame(root, sim_frame)

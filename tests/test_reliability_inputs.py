@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 import torch
 
-from detector.data import io
+from detector.data import io, labels
 from detector.data.kitti import DatasetError, KittiDataset, labels_to_lidar
 
 REPO = Path(__file__).resolve().parents[1]
@@ -290,10 +290,10 @@ def test_dontcare_placeholders_and_unknown_classes_are_read(tmp_path: Path) -> N
 def test_unknown_class_is_warned_once_per_run(
     monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
 ) -> None:
-    monkeypatch.setattr(io, "_warned_classes", set())
+    monkeypatch.setattr(labels, "_warned_classes", set())
     objs = [io.KittiObject(**{**o.__dict__, "type": "car"}) for o in io.read_label(SIM_LABEL)[:2]]
     cal = io.read_calib(SIM_CALIB)
-    with caplog.at_level(logging.WARNING, logger="detector.data.io"):
+    with caplog.at_level(logging.WARNING, logger="detector.data.labels"):
         gt = labels_to_lidar(objs, cal, where="frame.txt")
         labels_to_lidar(objs, cal, where="frame.txt")
     assert gt.names == ("car", "car")  # kept as boxes (drawing, collision tests), named as written
@@ -318,7 +318,7 @@ def test_case_sensitive_class_rule_in_every_metric(monkeypatch: pytest.MonkeyPat
     from workbench.analysis.matching import EvalInputs, FrameRecord, ObjectTable, build_inputs
     from workbench.analysis.waymo_ap import evaluate_waymo
 
-    monkeypatch.setattr(io, "_warned_classes", set())
+    monkeypatch.setattr(labels, "_warned_classes", set())
     gt = [kitti_obj("Car", -4), kitti_obj("car", 4)]
     pred = [kitti_obj("Car", -4, 0.9), kitti_obj("Car", 4, 0.8), kitti_obj("car", -4, 0.7)]
     inputs = build_inputs([FrameRecord("000000", gt, pred)])

@@ -14,10 +14,13 @@ from detector.boxes import corners, count_points_in_boxes, iou_bev, points_in_bo
 from detector.data.io import Calibration, read_label, write_label
 from detector.data.kitti import labels_to_lidar
 from detector.data.sim.dataset import SimFrame, dataset_preset, project_boxes, simulate_frame
-from detector.data.sim.meshes import OBJECT_TEMPLATES, Material, instance, object_template
+from detector.data.sim.layout import bend, unbend
+from detector.data.sim.materials import Material
 from detector.data.sim.raycast import RayCaster, window_bounds, window_rays
-from detector.data.sim.scene import Scene, SceneConfig, bend, generate_scene, unbend
+from detector.data.sim.scene import Scene, SceneConfig
 from detector.data.sim.sensor import hdl32e, hdl64e, ray_directions, simulate_returns, waymo_top
+from detector.data.sim.street import generate_scene
+from detector.data.sim.templates import OBJECT_TEMPLATES, instance, object_template
 
 KITTI = dataset_preset("kitti")
 

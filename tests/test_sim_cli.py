@@ -16,7 +16,8 @@ from detector.boxes import count_points_in_boxes
 from detector.data.io import read_calib, read_label
 from detector.data.kitti import KittiDataset
 from detector.data.sim import main
-from detector.data.sim.dataset import dataset_preset, split_ids, write_dataset
+from detector.data.sim.dataset import dataset_preset
+from detector.data.sim.writer import split_ids, write_dataset
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -197,7 +197,7 @@ def test_augmentation_moves_points_and_boxes_together() -> None:
 def _write_frames(root: Path, n: int) -> None:
     """``n`` frames of the simulator's scenario API: three cars each, inside the tiny config's 32 x 32 m range."""
     from detector.data.sim import ObjectSpec, simulate_scenario
-    from detector.data.sim.dataset import write_frame
+    from detector.data.sim.writer import write_frame
 
     ids = []
     for i in range(n):

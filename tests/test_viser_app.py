@@ -28,7 +28,7 @@ def tiny_model():
 @pytest.fixture(scope="module")
 def kitti_root(tmp_path_factory: pytest.TempPathFactory, sim_frame) -> Path:
     """The simulated KITTI frame 0 written in KITTI layout (points, labels, calibration)."""
-    from detector.data.sim.dataset import write_frame
+    from detector.data.sim.writer import write_frame
 
     root = tmp_path_factory.mktemp("kitti")
     write_frame(root, sim_frame)

@@ -1,6 +1,6 @@
 """``python -m detector.data.info FRAME``: read a LiDAR frame (and its labels) and print what is in it.
 
-Works on any file :func:`detector.data.io.read_points` reads. Labels and calibration next to a frame stored in KITTI
+Works on any file :func:`detector.data.points.read_points` reads. Labels and calibration next to a frame stored in KITTI
 layout are found automatically (or given with ``--labels``/``--calib``); each labelled object is listed with its
 distance and the number of points inside its box.
 """
@@ -14,8 +14,10 @@ import torch
 
 from detector.boxes import count_points_in_boxes
 from detector.cli import ArgumentParser, UsageError, parse, run_guarded
-from detector.data.io import read_calib, read_label, read_points
+from detector.data.calibration import read_calib
 from detector.data.kitti import find_frame_files, labels_to_lidar
+from detector.data.labels import read_label
+from detector.data.points import read_points
 
 __all__ = ["frame_statistics", "main"]
 

@@ -23,19 +23,10 @@ import numpy as np
 import torch
 
 from detector.boxes import boxes_camera_to_lidar
-from detector.data.io import (
-    KITTI_POINT_DIRS,
-    Calibration,
-    DataError,
-    KittiObject,
-    PointCloud,
-    read_calib,
-    read_label,
-    read_points,
-    read_text,
-    unknown_classes,
-    warn_unknown_classes,
-)
+from detector.data.calibration import Calibration, read_calib
+from detector.data.files import DataError, read_text
+from detector.data.labels import KittiObject, read_label, unknown_classes, warn_unknown_classes
+from detector.data.points import KITTI_POINT_DIRS, PointCloud, read_points
 
 __all__ = [
     "DatasetError",
@@ -106,7 +97,8 @@ def labels_to_lidar(
 
     Lines of a class KITTI does not know (names are case-sensitive: ``car`` is not ``Car``) are kept as boxes (for
     collision tests and drawing) and reported: one warning per new class name per process
-    (:func:`detector.data.io.warn_unknown_classes`, ``where`` names the file); the metrics ignore them like DontCare.
+    (:func:`detector.data.labels.warn_unknown_classes`, ``where`` names the file); the metrics ignore them like
+    DontCare.
 
     Raises:
         CalibrationError: the calibration cannot be inverted (see :meth:`Calibration.lidar_from_rect`).

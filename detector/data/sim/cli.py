@@ -6,7 +6,7 @@ Usage::
                                 [--workers K] [--quiet]
 
 Writes ``DIR/training/{velodyne,label_2,calib,sim_info}/<id>.*``, ``DIR/ImageSets/{train,val}.txt`` and
-``DIR/sim_config.json`` (formats in :mod:`detector.data.sim.dataset`). Frames already complete are skipped, so a run can
+``DIR/sim_config.json`` (formats in :mod:`detector.data.sim.writer`). Frames already complete are skipped, so a run can
 be resumed with the same parameters; the same seed gives byte-identical files whatever the number of workers. Bad
 arguments (negative or absurd counts: at most 1,000,000 frames and 256 workers, an output folder that cannot be
 written, an unknown preset, a folder holding a dataset made with other parameters — ``--frames``, ``--split-val``,
@@ -22,6 +22,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from detector.cli import ArgumentParser, UsageError, parse, run_guarded
+from detector.data.sim.dataset import dataset_preset
+from detector.data.sim.writer import MAX_FRAMES, write_dataset
 
 __all__ = ["main"]
 
@@ -53,8 +55,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parse(parser, argv)
 
     def body() -> int:
-        from detector.data.sim.dataset import MAX_FRAMES
-
         if args.frames < 0:
             raise UsageError(f"--frames must be >= 0, got {args.frames}")
         if args.frames > MAX_FRAMES:
@@ -67,8 +67,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise UsageError(f"--workers must be in [1, {MAX_WORKERS}], got {args.workers}")
         out = Path(args.out)
         _writable_dir(out)
-        from detector.data.sim.dataset import dataset_preset, write_dataset
-
         try:
             stats = write_dataset(
                 out,

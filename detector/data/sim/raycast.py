@@ -18,8 +18,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from detector.data.sim.meshes import MATERIAL_DROPOUT, MATERIAL_REFLECTANCE, Material
-from detector.data.sim.scene import RaySceneArrays, Scene, assemble, unbend
+from detector.data.sim.layout import unbend
+from detector.data.sim.materials import MATERIAL_DROPOUT, MATERIAL_REFLECTANCE, Material
+from detector.data.sim.scene import RaySceneArrays, Scene, assemble
 from detector.data.sim.sensor import SensorConfig, ray_directions, simulate_returns
 
 __all__ = ["MISS", "RayCaster", "Scan", "window_bounds", "window_rays"]
@@ -43,7 +44,7 @@ class Scan:
     owner: np.ndarray
     """(N,) int32 object index of each point (-1: static geometry)."""
     material: np.ndarray
-    """(N,) uint8 :class:`~detector.data.sim.meshes.Material` of each point."""
+    """(N,) uint8 :class:`~detector.data.sim.materials.Material` of each point."""
     first_hit_owner: np.ndarray
     """(R,) int32 owner of every ray's first hit before the return model (-1 static, -2 nothing hit)."""
     timings: dict[str, float] = field(default_factory=dict)
@@ -182,7 +183,7 @@ class RayCaster:
     ) -> tuple[np.ndarray, np.ndarray]:
         """Road markings on asphalt and windows on façades: returns (reflectance, effective material) per hit.
 
-        Both patterns live in street coordinates (:func:`~detector.data.sim.scene.unbend` for curved streets).
+        Both patterns live in street coordinates (:func:`~detector.data.sim.layout.unbend` for curved streets).
         """
         sc = self.scene
         refl = refl.copy()

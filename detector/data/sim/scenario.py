@@ -22,15 +22,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from detector.data.sim.dataset import SimConfig, SimFrame, dataset_preset, simulate_scene
-from detector.data.sim.meshes import MATERIAL_REFLECTANCE, Material, MeshBuilder, template_count
-from detector.data.sim.scene import (
-    SIZE_STATS,
-    Scene,
-    SceneObject,
-    _Occupancy,
-    _strip,
-    flat_ground,
-)
+from detector.data.sim.footprints import Occupancy
+from detector.data.sim.ground import flat_ground, ground_strip
+from detector.data.sim.materials import MATERIAL_REFLECTANCE, Material
+from detector.data.sim.meshes import MeshBuilder
+from detector.data.sim.placement import SIZE_STATS
+from detector.data.sim.scene import Scene, SceneObject
+from detector.data.sim.templates import template_count
 
 __all__ = ["ObjectSpec", "Occluder", "range_sweep", "scenario_scene", "simulate_scenario"]
 
@@ -48,7 +46,7 @@ class ObjectSpec:
     heading_deg: float = 0.0
     """Object heading, counter-clockwise from +x (0: driving away from the sensor, 90: crossing to the left)."""
     size: tuple[float, float, float] | None = None
-    """(dx, dy, dz) metres; None: the class mean of :data:`~detector.data.sim.scene.SIZE_STATS`."""
+    """(dx, dy, dz) metres; None: the class mean of :data:`~detector.data.sim.placement.SIZE_STATS`."""
     variant: int = 0
     """Template variant (shape or pose)."""
     reflectance: float = 0.3
@@ -88,10 +86,11 @@ def scenario_scene(
     mb = MeshBuilder()
     refl: list[np.ndarray] = []
     ground = flat_ground(ground_z0, rng)
-    occ = _Occupancy()
+    occ = Occupancy()
     occ.add(-0.6, 0.0, 4.8, 2.0, 0.0)  # the ego vehicle
     xk = np.arange(-80.0, 130.0 + 1e-9, 2.0)
-    _strip(mb, refl, ground, xk, -70.0, 70.0, 0.0, Material.ASPHALT, 2.0, float(MATERIAL_REFLECTANCE[Material.ASPHALT]))
+    asphalt = float(MATERIAL_REFLECTANCE[Material.ASPHALT])
+    ground_strip(mb, refl, ground, xk, -70.0, 70.0, 0.0, Material.ASPHALT, 2.0, asphalt)
     for o in occluders:
         a = math.radians(o.azimuth_deg)
         cx, cy = o.distance_m * math.cos(a), o.distance_m * math.sin(a)
