@@ -18,6 +18,7 @@ import os
 from pathlib import Path
 
 import numpy as np
+from PIL import Image, UnidentifiedImageError
 
 from detector.config import DataConfig
 from detector.data.io import Calibration, DataError
@@ -61,8 +62,6 @@ def image_size_of(points_path: str | os.PathLike[str], frame_id: str | None = No
     for ext in (".png", ".jpg", ".jpeg"):
         img = base / "image_2" / f"{stem}{ext}"
         if img.is_file():
-            from PIL import Image, UnidentifiedImageError  # pillow comes with matplotlib
-
             try:
                 with Image.open(img) as im:
                     return int(im.size[0]), int(im.size[1])
