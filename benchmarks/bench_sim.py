@@ -18,6 +18,11 @@ import tempfile
 import time
 from collections.abc import Sequence
 
+import torch
+
+from detector.data.sim.dataset import dataset_preset, simulate_frame
+from detector.data.sim.writer import write_frame
+
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the benchmark and print a Markdown table; returns the exit status."""
@@ -30,11 +35,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.frames < 1:
         print("bench_sim: error: --frames must be >= 1", file=sys.stderr)
         return 2
-    import torch
-
-    from detector.data.sim.dataset import dataset_preset, simulate_frame
-    from detector.data.sim.writer import write_frame
-
     try:
         cfg = dataset_preset(args.preset)
     except ValueError as e:

@@ -24,6 +24,10 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+from tqdm.auto import tqdm
+
+from detector.data.io import read_points
+from detector.data.sim.dataset import dataset_preset, simulate_frame
 
 REPO = Path(__file__).resolve().parents[1]
 REAL = REPO.parent / "shared" / "data" / "kitti" / "training" / "velodyne" / "000001.bin"
@@ -76,11 +80,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("sim_vs_real: error: --frames must be >= 1 and --cars >= 0", file=sys.stderr)
         return 2
 
-    from tqdm.auto import tqdm
-
-    from detector.data.io import read_points
-    from detector.data.sim.dataset import dataset_preset, simulate_frame
-
     cfg = dataset_preset("kitti")
     real = None
     if args.real.is_file():
@@ -132,10 +131,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 def _figure(
     out: Path, real: np.ndarray | None, sims: list, st: list[dict], real_st: dict | None, cars: tuple[list, list] | None
 ) -> None:
-    import matplotlib
+    import matplotlib  # optional heavy dependency: only the figure needs it
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # after the backend is chosen
 
     fig, ax = plt.subplots(2, 3, figsize=(18, 11))
     sim = sims[0].points

@@ -16,6 +16,9 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from detector.data.sim.dataset import dataset_preset
+from detector.data.sim.writer import write_dataset
+
 REPO = Path(__file__).resolve().parents[1]
 SEED = 5
 FRAMES = 2
@@ -27,9 +30,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", type=Path, default=REPO / "assets" / "kitti_sim")
     args = p.parse_args(None if argv is None else list(argv))
-    from detector.data.sim.dataset import dataset_preset
-    from detector.data.sim.writer import write_dataset
-
     out: Path = args.out
     tmp = out.with_name(f".{out.name}.tmp")
     if tmp.exists():
