@@ -22,8 +22,8 @@ from detector.config import NmsConfig, preset
 from detector.data import io
 from detector.model import PopRcnn
 from workbench.inspect import main as inspect_main
-from workbench.process import vulkan_available
 from workbench.rerun_log import ENTITY_PATHS, log_static, log_trace
+from workbench.rerun_viewer import vulkan_available
 from workbench.rrd import entity_instance_counts
 
 REPO = Path(__file__).resolve().parents[1]

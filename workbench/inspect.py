@@ -21,7 +21,7 @@ visible warning.
 
 This module only parses arguments: frames, model and labels come from :mod:`workbench.session`, what a frame looks like
 from :class:`workbench.scene.FrameView`, the Rerun entities from :mod:`workbench.rerun_log`, the viewer processes from
-:mod:`workbench.process` (the session names it used to define, ``resolve_frames``, ``resolve_model``, ..., live in
+:mod:`workbench.rerun_viewer` (the session names it used to define, ``resolve_frames``, ``resolve_model``, ..., live in
 :mod:`workbench.session` now).
 """
 
@@ -48,20 +48,17 @@ from detector.cli import (
     parse,
 )
 from detector.data.io import read_calib, read_label, read_points
-from workbench.process import (
-    ChildServer,
+from workbench.process import ChildServer, parse_host, resolve_port, run_cli
+from workbench.rerun_log import default_blueprint, log_static, log_view
+from workbench.rerun_viewer import (
     check_rerun_url,
-    parse_host,
     publish,
     rerun_executable,
-    resolve_port,
-    run_cli,
     screenshot,
     serve_web,
     spawn_viewer,
     vulkan_available,
 )
-from workbench.rerun_log import default_blueprint, log_static, log_view
 from workbench.scene import FrameView
 from workbench.session import FrameInput, Session, add_model_arguments, open_model_from_args, resolve_frames
 
