@@ -276,6 +276,32 @@ def test_bad_checkpoint(tmp_path: Path, checkpoint: Path, tool: str, case: str) 
     refused_and_nothing_written(CHECKPOINT_TOOLS[tool](data, bad, out), tmp_path, [data, out], f"{tool} × {case}")
 
 
+# --set FIELD=VALUE on every tool that builds a detector: a wrong name or value, or a change the weights cannot fit
+SET_TOOLS: dict[str, Tool] = {
+    **{k: CHECKPOINT_TOOLS[k] for k in ("inspect", "evaluate", "fp", "summary", "serve")},
+    "train": lambda d, c, o: train_args(d, o, iters=2),
+    "workbench.train": lambda d, c, o: ["workbench.train", *train_args(d, o, iters=2)[1:]],
+}
+BAD_SETS = {
+    "unknown field": "head.score_thres=0.1",
+    "bad value": "head.score_thresh=abc",
+    "shape change": "head.shared_fc=[8, 8]",  # the checkpoint's weights cannot fit (a preset to train may change)
+}
+
+
+@pytest.mark.parametrize(
+    ("tool", "case"),
+    # a preset about to be trained has no weights to fit: a shape change is a fine input there
+    [(t, c) for t in sorted(SET_TOOLS) for c in sorted(BAD_SETS) if not (c == "shape change" and t.endswith("train"))],
+)
+def test_bad_set(tmp_path: Path, checkpoint: Path, tool: str, case: str) -> None:
+    data = dataset(tmp_path)
+    out = tmp_path / "out"
+    out.mkdir()
+    args = [*SET_TOOLS[tool](data, checkpoint, out), "--set", BAD_SETS[case]]
+    refused_and_nothing_written(args, tmp_path, [data, out], f"{tool} × --set {case}")
+
+
 def _busy_port() -> tuple[socket.socket, int]:
     s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     s.bind(("127.0.0.1", 0))
