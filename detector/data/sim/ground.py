@@ -58,51 +58,34 @@ class Ground:
         return [tuple(float(v) for v in w) for w in self.waves]
 
 
+def _waves(
+    rng: np.random.Generator, n: int, wavelength_m: tuple[float, float], amplitude_m: float
+) -> list[tuple[float, float, float, float]]:
+    """``n`` plane waves (amplitude, kx, ky, phase) of random direction, wavelength in ``wavelength_m`` and amplitude
+    ``amplitude_m`` x U(0.5, 1.5)."""
+    waves = []
+    for _ in range(n):
+        lam = rng.uniform(*wavelength_m)
+        ang = rng.uniform(0, 2 * math.pi)
+        k = 2 * math.pi / lam
+        waves.append(
+            (amplitude_m * rng.uniform(0.5, 1.5), k * math.cos(ang), k * math.sin(ang), rng.uniform(0, 2 * math.pi))
+        )
+    return waves
+
+
 def make_ground(cfg: SceneConfig, z0: float, rng: np.random.Generator) -> Ground:
     """Draw sloped, undulating, rough ground with height ``z0`` at the sensor's foot (module docstring)."""
     sx, sy = rng.uniform(-cfg.max_slope, cfg.max_slope, 2)
     sy *= 0.5
-    waves = []
-    for _ in range(3):  # undulation, wavelengths 25-90 m
-        lam = rng.uniform(25, 90)
-        ang = rng.uniform(0, 2 * math.pi)
-        waves.append(
-            (
-                cfg.undulation_m / 3 * rng.uniform(0.5, 1.5),
-                2 * math.pi / lam * math.cos(ang),
-                2 * math.pi / lam * math.sin(ang),
-                rng.uniform(0, 2 * math.pi),
-            )
-        )
-    for _ in range(4):  # roughness, wavelengths 1.3-5 m
-        lam = rng.uniform(1.3, 5.0)
-        ang = rng.uniform(0, 2 * math.pi)
-        waves.append(
-            (
-                cfg.roughness_m / 4 * rng.uniform(0.5, 1.5),
-                2 * math.pi / lam * math.cos(ang),
-                2 * math.pi / lam * math.sin(ang),
-                rng.uniform(0, 2 * math.pi),
-            )
-        )
+    waves = _waves(rng, 3, (25.0, 90.0), cfg.undulation_m / 3)  # undulation
+    waves += _waves(rng, 4, (1.3, 5.0), cfg.roughness_m / 4)  # roughness
     return Ground(z0, float(sx), float(sy), np.array(waves))
 
 
 def flat_ground(z0: float, rng: np.random.Generator, roughness_m: float = 0.01) -> Ground:
     """Level ground at height ``z0`` with only small-scale roughness (for controlled scenarios)."""
-    waves = []
-    for _ in range(4):
-        lam = rng.uniform(1.3, 5.0)
-        ang = rng.uniform(0, 2 * math.pi)
-        waves.append(
-            (
-                roughness_m / 4 * rng.uniform(0.5, 1.5),
-                2 * math.pi / lam * math.cos(ang),
-                2 * math.pi / lam * math.sin(ang),
-                rng.uniform(0, 2 * math.pi),
-            )
-        )
-    return Ground(z0, 0.0, 0.0, np.array(waves))
+    return Ground(z0, 0.0, 0.0, np.array(_waves(rng, 4, (1.3, 5.0), roughness_m / 4)))
 
 
 def _knots(lo: float, hi: float, cell: float, origin_fine: float = 40.0) -> np.ndarray:
