@@ -2,7 +2,8 @@
 
 The detector's training loop takes validation as a callable and never imports the workbench (ARCHITECTURE.md §6);
 this module builds that callable from the workbench's evaluation: detect on the first ``frames`` frames of the
-dataset's ``val`` split (each cropped to the model's input as in :func:`detector.data.fov.model_points`) and score
+dataset's ``val`` split (:func:`workbench.evaluate.detector_predictor`: the camera-FOV crop of the model's data
+config, as every tool) and score
 KITTI 3D AP R40, Moderate, strict overlaps, per class of the model (`../shared/reference/EVALUATION.md` §1). The loop
 logs the result to ``val_log.csv`` as ``<class>_3d_r40_moderate`` columns, rounded to 0.01.
 """
@@ -11,13 +12,12 @@ from __future__ import annotations
 
 import os
 
-from detector.data.fov import model_points
 from detector.data.kitti import KittiDataset
-from detector.data.predictions import detections_to_kitti_objects
 from detector.model import PopRcnn
 from detector.train.loop import TrainConfig, Validation
 from workbench.analysis.kitti_ap import evaluate_kitti
 from workbench.analysis.matching import FrameRecord, build_inputs
+from workbench.evaluate import detector_predictor
 
 __all__ = ["kitti_validation", "validation_for_run"]
 
@@ -36,14 +36,13 @@ def kitti_validation(data: str | os.PathLike[str], frames: int = TrainConfig.val
 
     def validate(model: PopRcnn, iteration: int) -> dict[str, float]:
         """3D AP R40 (Moderate) per class at ``iteration``, e.g. ``{"Car_3d_r40_moderate": 71.3, ...}``."""
+        predict = detector_predictor(model)
         records = []
         for fid in ids:
             fr = ds.frame(fid)
             if fr.calib is None or fr.objects is None:
                 continue
-            det = model.detect(model_points(fr.points, fr.calib, fr.files.points, model.cfg.data)[0]).detections
-            preds = detections_to_kitti_objects(det, model.cfg.class_names, fr.calib)
-            records.append(FrameRecord(fid, fr.objects, preds, fr.calib))
+            records.append(FrameRecord(fid, fr.objects, predict(fr), fr.calib))
         if not records:
             return {}
         names = model.cfg.class_names
