@@ -29,7 +29,7 @@ from workbench.viser_app import ViewFrame, WorkbenchApp, start_server
 @pytest.fixture(scope="module")
 def detected(tmp_path_factory: pytest.TempPathFactory, sim_frame):
     """The simulated KITTI frame 0 (points, labels, calibration) through the untrained tiny model, via the session."""
-    from detector.data.sim.dataset import write_frame
+    from detector.data.sim.writer import write_frame
     from detector.model import PopRcnn
 
     root = tmp_path_factory.mktemp("kitti")
