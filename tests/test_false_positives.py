@@ -414,6 +414,37 @@ def test_cli_detector_path_adds_dadcs_columns(tmp_path: Path, monkeypatch: pytes
     assert "predictions" not in {p.name for p in out.iterdir()}  # nothing but the outputs is written
 
 
+def test_cli_detector_path_with_no_detections_counts_every_label_as_missed(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A model that finds nothing: no false positives, every labelled object a miss, exit 0 (not a crash)."""
+    import types
+
+    import torch
+
+    import workbench.session
+    from detector.config import DataConfig
+
+    make_split(tmp_path)
+
+    class BlindModel:
+        cfg = types.SimpleNamespace(class_names=("Car", "Pedestrian", "Cyclist"), data=DataConfig())
+
+        def detect(self, points: np.ndarray, *, trace: bool = False) -> types.SimpleNamespace:
+            none = torch.zeros(0, dtype=torch.int64)
+            det = Detections(torch.zeros(0, 7), torch.zeros(0), none, none, none)
+            density = types.SimpleNamespace(
+                num_points=torch.zeros(0), distance=torch.zeros(0), density=torch.zeros(0, 1)
+            )
+            return types.SimpleNamespace(detections=det, trace=types.SimpleNamespace(density=density))
+
+    monkeypatch.setattr(workbench.session, "resolve_model", lambda *a, **k: (BlindModel(), None))
+    out = tmp_path / "out"
+    assert main(["--data", str(tmp_path / "data"), "--preset", "x", "--out", str(out), "--quiet", "--no-figures"]) == 0
+    assert len(pd.read_csv(out / "false_positives.csv")) == 0
+    assert len(pd.read_csv(out / "misses.csv")) == len(GT) + 1  # frame 0's labels and frame 1's car
+
+
 def test_from_detections_and_from_kitti_give_the_same_attribution() -> None:
     """The model path (Detections, names from class_names) and the disk path (KITTI lines) agree on one frame."""
     import torch
