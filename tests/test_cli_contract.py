@@ -209,6 +209,17 @@ def test_bad_frame(tmp_path: Path, checkpoint: Path, tool: str, case: str) -> No
     refused_and_nothing_written(args, tmp_path, [data, out], f"{tool} × {case}")
 
 
+@pytest.mark.parametrize("case", ["cut to 20-byte records", "text file"])
+def test_training_with_validation_checks_the_val_frames_first(tmp_path: Path, case: str) -> None:
+    """A bad *val* frame (the train frame is fine) stops `workbench.train --val-every 1` before training starts."""
+    data = dataset(tmp_path)
+    (data / "training" / "velodyne" / f"{FRAME_ID}.bin").write_bytes(BAD_FRAMES[case])  # 000000: the val split
+    out = tmp_path / "out"
+    out.mkdir()
+    args = ["workbench.train", *train_args(data, out, iters=2)[1:-2], "--val-every", "1"]
+    refused_and_nothing_written(args, tmp_path, [data, out], f"workbench.train × val frame {case}")
+
+
 @pytest.mark.parametrize("case", sorted(GOOD_FRAMES))
 @pytest.mark.parametrize("tool", sorted(FRAME_TOOLS))
 def test_acceptable_frame(tmp_path: Path, checkpoint: Path, tool: str, case: str) -> None:

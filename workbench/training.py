@@ -25,14 +25,18 @@ __all__ = ["kitti_validation", "validation_for_run"]
 def kitti_validation(data: str | os.PathLike[str], frames: int = TrainConfig.val_frames) -> Validation:
     """The validation hook on the first ``frames`` frames of ``data``'s ``val`` split.
 
-    The split is opened here, so a dataset without one fails before training starts. Frames without labels or
-    calibration are skipped; with none left the hook returns no metrics (the loop then logs nothing).
+    The split and its frames are read here, so a dataset without one, or a bad file among them, fails before
+    training starts. Frames without labels or calibration are skipped; with none left the hook returns no metrics
+    (the loop then logs nothing).
 
     Raises:
         DatasetError: ``data`` has no readable ``val`` split (one line naming the splits it has).
+        DataError: a val frame's points, labels or calibration cannot be read (one line naming the file).
     """
     ds = KittiDataset(data, split="val")
     ids = ds.ids[:frames]
+    for fid in ids:  # read once now: a bad val file stops the run before training, not an epoch into it
+        ds.frame(fid).gt()
 
     def validate(model: PopRcnn, iteration: int) -> dict[str, float]:
         """3D AP R40 (Moderate) per class at ``iteration``, e.g. ``{"Car_3d_r40_moderate": 71.3, ...}``."""
