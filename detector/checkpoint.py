@@ -82,10 +82,10 @@ def with_overrides(model: PopRcnn, overrides: Sequence[str]) -> PopRcnn:
     if cfg == model.cfg:
         return model
     new = PopRcnn(cfg).to(next(model.parameters()).device)
+    have = model.state_dict()
     try:
-        new.load_state_dict(model.state_dict(), strict=True)
-    except RuntimeError as e:
-        detail = str(e).strip().splitlines()[-1].strip()
-        sets = " ".join(overrides)
-        raise ConfigError(f"--set {sets}: changes the network, so the weights do not fit ({detail})") from None
+        check_state_dict(new.state_dict(), have, f"--set {' '.join(overrides)} changes the network")
+    except CheckpointError as e:
+        raise ConfigError(f"{e}, so the weights do not fit") from None
+    new.load_state_dict(have, strict=True)
     return new.train(model.training)
