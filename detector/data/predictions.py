@@ -17,8 +17,7 @@ import numpy as np
 import torch
 
 from detector.boxes import boxes_lidar_to_camera, corners
-from detector.cli import UsageError
-from detector.data.io import Calibration, KittiObject, read_label
+from detector.data.io import Calibration, DataError, KittiObject, read_label
 from detector.stages import Detections
 
 __all__ = [
@@ -51,12 +50,12 @@ def load_predictions(pred_dir: str | Path, ids: Sequence[str]) -> tuple[dict[str
     """Read ``<id>.txt`` for every id: ``(predictions by id, ids without a file, files for other ids)``.
 
     Raises:
-        UsageError: the folder does not exist, or holds no file for any of the ids.
+        DataError: the folder does not exist, or holds no file for any of the ids.
         LabelError: a malformed file.
     """
     pred_dir = Path(pred_dir)
     if not pred_dir.is_dir():
-        raise UsageError(f"{pred_dir}: no such predictions folder")
+        raise DataError(f"{pred_dir}: no such predictions folder")
     wanted = set(ids)
     others = sum(1 for p in pred_dir.glob("*.txt") if p.stem not in wanted)
     preds: dict[str, list[KittiObject]] = {}
@@ -69,7 +68,7 @@ def load_predictions(pred_dir: str | Path, ids: Sequence[str]) -> tuple[dict[str
             preds[frame_id] = []
             missing.append(frame_id)
     if ids and len(missing) == len(ids):
-        raise UsageError(f"{pred_dir}: no prediction file for any of the {len(ids)} frames (expected <id>.txt files)")
+        raise DataError(f"{pred_dir}: no prediction file for any of the {len(ids)} frames (expected <id>.txt files)")
     return preds, missing, others
 
 
