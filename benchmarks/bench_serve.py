@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from PIL import Image
 import torch
 
 from detector.checkpoint import load_model
@@ -29,8 +30,6 @@ ASSET = REPO / "assets" / "kitti_sim" / "training" / "velodyne" / "000000.bin"
 
 
 def drawn_fraction(png: bytes) -> float:
-    from PIL import Image  # pillow comes with matplotlib; only the screenshot step needs it
-
     img = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), dtype=np.int16)
     background = np.median(img.reshape(-1, 3), axis=0)
     return float((np.abs(img - background).sum(axis=2) > 30).mean())
