@@ -17,8 +17,8 @@ import time
 from pathlib import Path
 
 import numpy as np
-from PIL import Image
 import torch
+from PIL import Image
 
 from detector.checkpoint import load_model
 from detector.data.io import read_points
