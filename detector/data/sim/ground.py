@@ -184,54 +184,13 @@ def ground_mesh(
     spans = [(-cfg.x_back_m, cfg.x_front_m)] if cut is None else [(-cfg.x_back_m, cut[0]), (cut[1], cfg.x_front_m)]
     for a, b in spans:
         k = _sub_knots(xk, a, b)
-        ground_strip(
-            mb,
-            refl,
-            ground,
-            k,
-            lay.walk_lo[1] - far,
-            lay.walk_lo[1],
-            r_lo,
-            Material.TERRAIN,
-            cell,
-            float(MATERIAL_REFLECTANCE[Material.TERRAIN]),
-        )
-        ground_strip(
-            mb,
-            refl,
-            ground,
-            k,
-            lay.walk_lo[1],
-            lay.road_lo,
-            r_lo,
-            Material.CONCRETE,
-            cell,
-            float(MATERIAL_REFLECTANCE[Material.CONCRETE]),
-        )
-        ground_strip(
-            mb,
-            refl,
-            ground,
-            k,
-            lay.road_hi,
-            lay.walk_hi[1],
-            r_hi,
-            Material.CONCRETE,
-            cell,
-            float(MATERIAL_REFLECTANCE[Material.CONCRETE]),
-        )
-        ground_strip(
-            mb,
-            refl,
-            ground,
-            k,
-            lay.walk_hi[1],
-            lay.walk_hi[1] + far,
-            r_hi,
-            Material.TERRAIN,
-            cell,
-            float(MATERIAL_REFLECTANCE[Material.TERRAIN]),
-        )
+        for y0, y1, lift, mat in (  # terrain, sidewalk | road | sidewalk, terrain
+            (lay.walk_lo[1] - far, lay.walk_lo[1], r_lo, Material.TERRAIN),
+            (lay.walk_lo[1], lay.road_lo, r_lo, Material.CONCRETE),
+            (lay.road_hi, lay.walk_hi[1], r_hi, Material.CONCRETE),
+            (lay.walk_hi[1], lay.walk_hi[1] + far, r_hi, Material.TERRAIN),
+        ):
+            ground_strip(mb, refl, ground, k, y0, y1, lift, mat, cell, float(MATERIAL_REFLECTANCE[mat]))
         _curb_face(mb, refl, ground, k, lay.road_lo, 0.0, r_lo)
         _curb_face(mb, refl, ground, k, lay.road_hi, 0.0, r_hi)
     if cut is not None:
