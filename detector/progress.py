@@ -38,7 +38,10 @@ class LogLines(tqdm):  # type: ignore[misc]
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         kwargs["file"] = _Lines(kwargs.get("file") or sys.stderr)
-        kwargs.update(mininterval=0, miniters=1)
+        # Every update is looked at (the line decides when to print); the rate is the run's average, as work that
+        # arrives in bursts (a worker pool handing back several frames at once) made tqdm's moving average of the
+        # last interval read 164141 frame/s and 00:00 left.
+        kwargs.update(mininterval=0, miniters=1, smoothing=0)
         if kwargs.get("total") is not None or (args and hasattr(args[0], "__len__")):
             kwargs.setdefault(
                 "bar_format",

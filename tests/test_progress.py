@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import io
+import re
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 from tqdm.auto import tqdm
@@ -27,6 +29,16 @@ def test_log_lines_at_each_tenth_and_the_end() -> None:
     assert "\r" not in buf.getvalue() and "" not in lines
     assert [ln.split("(")[1].split(" ")[0] for ln in lines] == [f"{n}/25" for n in (3, 6, 9, 12, 15, 18, 21, 24, 25)]
     assert lines[-1].startswith("predict: 100% (25/25 frame)")
+
+
+def test_the_rate_is_the_average_of_bursty_work() -> None:
+    """Items that arrive in bursts (a worker pool) report the run's mean rate, not the last burst's."""
+    buf = io.StringIO()
+    for i in progress(range(10), desc="sim", unit="frame", file=buf):
+        if i % 5 == 0:
+            time.sleep(0.1)  # then four items at once
+    rate = float(re.search(r"([0-9.]+) ?frame/s", buf.getvalue().splitlines()[-1]).group(1))
+    assert 0 < rate <= 10 / 0.2  # at least 0.2 s for 10 items; the last interval alone would give thousands
 
 
 def test_without_a_total_every_hundred_and_the_last_count() -> None:
