@@ -39,7 +39,8 @@ from _timing import MatmulReference, autocast, flop_counter, fmt_spread, spread,
 
 from detector.checkpoint import load_model
 from detector.cli import ArgumentParser, UsageError, check_device, run_guarded
-from detector.data.io import atomic_write, read_points
+from detector.data.io import atomic_write
+from workbench.session import model_input
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_FRAME = REPO / "assets" / "kitti_sim" / "training" / "velodyne" / "000000.bin"
@@ -51,11 +52,6 @@ STAGE_MODULES = {
     "pop_fuse": "fuse",
     "roi_head": "head",
 }
-
-
-def load_points(path: Path) -> torch.Tensor:
-    """The frame's (N, 4) points."""
-    return torch.from_numpy(read_points(path).points)
 
 
 def stage_ratios(runs: list[dict[str, float]], mm: list[float], flops: dict[str, int]) -> dict[str, dict[str, float]]:
@@ -98,9 +94,9 @@ def fuse_pairs(model: Any, grid: Any, ref: MatmulReference, pairs: int, device: 
 
 def measure(name: str, frame: Path, repeat: int, device: torch.device, amp: str, fuse_only: bool, prof: bool) -> dict:
     """Timings, FLOPs, interleaved ratios and peak RSS of one preset (run in a fresh process for the memory number)."""
-    points = load_points(frame)
     torch.manual_seed(0)
     model = load_model(name, device=device)
+    points = torch.from_numpy(model_input(model, frame))  # what the model sees: its camera-FOV crop applied
     base_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     ref = MatmulReference(device, amp)
 

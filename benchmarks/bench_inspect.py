@@ -20,9 +20,8 @@ import rerun as rr
 import torch
 
 from detector.checkpoint import load_model
-from detector.data.io import read_points
 from workbench.rerun_log import default_blueprint, log_static, log_trace
-from workbench.session import DEMO_CHECKPOINT
+from workbench.session import DEMO_CHECKPOINT, model_input
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_FRAME = REPO / "assets" / "kitti_sim" / "training" / "velodyne" / "000000.bin"
@@ -39,7 +38,7 @@ def main() -> None:
     source = args.preset or (str(DEMO_CHECKPOINT) if DEMO_CHECKPOINT.is_file() else "pop_rcnn_v_lite")
     torch.manual_seed(0)
     model = load_model(source)
-    points = read_points(args.frame).points
+    points = model_input(model, args.frame)  # what the model sees: its camera-FOV crop applied
     model.detect(points)  # warm-up
 
     def timed(fn) -> float:
@@ -56,8 +55,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
 
         def full() -> None:
-            pts = read_points(args.frame).points
-            out = model.detect(pts, trace=True)
+            out = model.detect(model_input(model, args.frame), trace=True)
             path = Path(tmp) / "bench.rrd"
             rec = rr.RecordingStream("bench", recording_id="bench")
             rec.save(str(path), default_blueprint=default_blueprint())

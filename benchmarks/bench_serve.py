@@ -21,7 +21,7 @@ import torch
 from PIL import Image
 
 from detector.checkpoint import load_model
-from detector.data.io import read_points
+from workbench.session import model_input
 from workbench.viser_app import CHROMIUM, CHROMIUM_ARGS, ViewFrame, WorkbenchApp, start_server
 
 REPO = Path(__file__).resolve().parents[1]
@@ -43,9 +43,9 @@ def main() -> None:
     args = parser.parse_args()
     from playwright.sync_api import sync_playwright  # optional dev dependency (a browser driver)
 
-    points = read_points(args.frame).points
     torch.manual_seed(0)
     model = load_model(args.preset)
+    points = model_input(model, args.frame)  # what the model sees: its camera-FOV crop applied
     t = time.perf_counter()
     trace = model.detect(points, trace=True).trace
     t_model = time.perf_counter() - t

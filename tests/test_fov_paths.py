@@ -40,6 +40,7 @@ from workbench.session import (
     demo_model_note,
     detect_points,
     load_demo_model,
+    model_input,
     resolve_frames,
     resolve_model,
 )
@@ -161,6 +162,17 @@ def test_session_detect_path_crops_and_keeps_the_rest(root: Path, frame, model: 
     off = Recording(_off(model))
     d = Session(tuple(resolve_frames(root, split="all")), off).detect(0)
     assert len(off.seen[0]) == len(points) and d.outside is None and d.note is None
+
+
+def test_benchmark_input_is_what_the_model_sees(tmp_path: Path, root: Path, frame, model: PopRcnn) -> None:
+    """``model_input`` (the benchmarks' points) crops as the detect path does; no calibration: the whole file."""
+    points, mask = frame
+    path = root / "training" / "velodyne" / "000000.bin"
+    np.testing.assert_array_equal(model_input(model, path), points[mask])
+    np.testing.assert_array_equal(model_input(_off(model), resolve_frames(path)[0]), points)
+    bare = tmp_path / "000000.bin"
+    bare.write_bytes(path.read_bytes())
+    np.testing.assert_array_equal(model_input(model, bare), points)
 
 
 def test_no_calibration_runs_the_whole_frame_with_a_note(frame, model: PopRcnn) -> None:

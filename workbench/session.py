@@ -68,6 +68,7 @@ __all__ = [
     "frame_labels",
     "load_demo_model",
     "match_labels",
+    "model_input",
     "open_model",
     "open_model_from_args",
     "resolve_frames",
@@ -429,6 +430,17 @@ def detect_points(
     out = model.detect(seen, trace=trace)
     names = tuple(out.detections.names(model.cfg.class_names))
     return DetectedFrame(name, len(points), seen, note, out, names, outside=outside)
+
+
+def model_input(model: Any, frame: FrameInput | str | os.PathLike[str]) -> np.ndarray:
+    """The (N, >=4) points of ``frame`` (a :class:`FrameInput` or a point file) that ``model`` sees: the camera-FOV
+    crop of its data config applied as in :func:`detect_points` (benchmarks time the forward pass on these)."""
+    if not isinstance(frame, FrameInput):
+        frame = resolve_frames(frame)[0]
+    points = read_points(frame.points).points
+    calib = read_calib(frame.calib) if frame.calib is not None else None
+    mask, _ = model_points_mask(points, calib, frame.points, model.cfg.data)
+    return points if mask is None else points[mask]
 
 
 def detect_frame(model: Any, frame: FrameInput, *, trace: bool = True, labels: bool = True) -> DetectedFrame:
