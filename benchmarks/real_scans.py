@@ -13,7 +13,7 @@ detection range x 0–70.4 m, |y| < 40 m:
 Each model sees a frame as every tool shows it to it (:func:`workbench.session.detect_points`: its camera-FOV crop).
 Goal of #19: Car recall at 3D IoU 0.7 ≥ 50 %, ≤ 2 confident unmatched detections per frame.
 
-Run: ``python benchmarks/real_scans.py [--data DIR ...] [--models NAME_OR_CHECKPOINT ...] [--out report.md]``.
+Run: ``python benchmarks/real_scans.py [--data DIR ...] [--models [LABEL=]NAME_OR_CHECKPOINT ...] [--out report.md]``.
 """
 
 from __future__ import annotations
@@ -128,15 +128,18 @@ def report(results: dict[str, Tally]) -> str:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--data", nargs="+", type=Path, default=[REAL_KITTI], help="KITTI-layout folders with labels")
-    p.add_argument("--models", nargs="+", default=list(DEMO_MODELS), help="demo-model names or checkpoints")
+    p.add_argument("--models", nargs="+", default=list(DEMO_MODELS),
+                   help="demo-model names or checkpoints, each optionally as LABEL=CHECKPOINT")  # fmt: skip
     p.add_argument("--out", type=Path, help="also write the table (markdown) and a .json beside it")
     args = p.parse_args()
     frames = [f for root in args.data for f in resolve_frames(root, split="all") if f.label and f.calib]
     if not frames:
         raise SystemExit(f"no labelled frames with calibration in {', '.join(map(str, args.data))}")
     results: dict[str, Tally] = {}
-    for name in args.models:
-        model = open_model(str(DEMO_MODELS.get(name, name)), warn_prefix="")  # a demo name or a checkpoint file
+    for entry in args.models:
+        name, _, source = entry.rpartition("=")
+        name = name or source
+        model = open_model(str(DEMO_MODELS.get(source, source)), warn_prefix="")  # a demo name or a checkpoint file
         results[name] = tally = Tally()
         for fr in frames:
             score_frame(tally, model, fr)

@@ -6,8 +6,10 @@ Reads the run folders of ``scripts/train_demo_models.sh`` (``WORK/run_<preset>/`
 each run, or with ``--iteration N`` the snapshot ``iter_<N>.safetensors`` of both (an interim model, labelled so in
 the card). By default the exported weights are the average of the run's kept snapshots from half the shipped
 iteration on (SWA, ``python -m detector.train.swa``; ``--swa-from K`` moves the start, ``--swa-from 0`` exports the
-snapshot alone), and every export gets its BatchNorm statistics recomputed (precise BN). Then, for both presets side by
-side, it
+snapshot alone), and every export gets its BatchNorm statistics recomputed (precise BN). For the final models both
+candidates, the final weights and SWA, are scored on a selection set (``WORK/sim_select``, its own seed) and the one
+with the higher mean 3D AP R40 Moderate over Car, Pedestrian and Cyclist ships (a tie ships the final weights): a rule
+fixed before any validation number of these runs was seen (:func:`choose`). Then, for both presets side by side, it
 
 1. evaluates each exported checkpoint on ``WORK/sim_val`` with ``python -m workbench.evaluate`` (kept in
    ``WORK/eval_<export>/``; skipped when its ``metrics.csv`` exists), and with SWA the snapshot alone too, for
@@ -17,7 +19,7 @@ side, it
    (``range_breakdown.png``);
 4. copies the checkpoints into ``assets/models/`` and writes ``README.md``: data, commands, training time, the KITTI
    3D AP R40 table, the Waymo-style range breakdown with POP − Voxel per cell, timings, and where the acceptance
-   targets of issue 11 stand.
+   targets of issue 19 stand.
 """
 
 from __future__ import annotations
@@ -45,7 +47,7 @@ from workbench.analysis.plots import plot_range_comparison, save_figure
 REPO = Path(__file__).resolve().parents[1]
 OUT = REPO / "assets" / "models"
 PRESETS = {"pop_rcnn_v_lite": "POP-RCNN-V lite", "voxel_rcnn_lite": "Voxel-RCNN lite"}
-TARGETS = {"Car": 75.0, "Pedestrian": 50.0, "Cyclist": 50.0}  # issue 11: POP-RCNN-V lite, 3D AP R40 Moderate
+TARGETS = {"Car": 85.0, "Pedestrian": 58.0, "Cyclist": 78.0}  # issue 19: POP-RCNN-V lite, 3D AP R40 Moderate
 LIMIT_MB = 25.0
 STAGES = ("backbone3d", "bev", "rpn", "pop_pool", "pop_fuse", "roi_head")
 
@@ -65,6 +67,26 @@ def class_counts(root: Path, split: str) -> Counter:
             if line.strip():
                 counts[line.split()[0]] += 1
     return counts
+
+
+def moderate_ap(m: pd.DataFrame, category: str) -> float:
+    """KITTI 3D AP R40 Moderate of ``category`` at its matching IoU in a ``metrics.csv`` table (NaN when absent)."""
+    sel = m[
+        (m.metric == "kitti_3d_r40")
+        & (m.category == category)
+        & (m.difficulty == "Moderate")
+        & (m.iou == MATCH_IOU[category])
+    ]
+    return float(sel.value.iloc[0]) if len(sel) else float("nan")
+
+
+def choose(scores: dict[str, pd.DataFrame]) -> tuple[str, dict[str, float]]:
+    """The rule that picks the shipped weights among candidates (``{"final": metrics, "SWA": metrics}`` on the
+    selection set): the highest mean 3D AP R40 Moderate over the classes of :data:`TARGETS` (a missing class counts 0);
+    a tie goes to the first candidate. Returns the chosen name and every candidate's mean."""
+    means = {k: float(np.mean([np.nan_to_num(moderate_ap(m, c)) for c in TARGETS])) for k, m in scores.items()}
+    best = max(means.values())
+    return next(k for k, v in means.items() if v == best), means
 
 
 def kitti_table(metrics: dict[str, pd.DataFrame]) -> str:
@@ -146,6 +168,20 @@ def swa(ckpts: list[Path], work: Path, out: Path, frames: int) -> Path:
     return out
 
 
+def real_scans(ckpts: dict[str, Path], shipped: Path, out: Path) -> str | None:
+    """``benchmarks/real_scans.py`` on the real labelled scans of ``../shared/data``: the new models beside the ones
+    in ``shipped`` (the previous demo models, before they are replaced); None when the real scans are absent."""
+    if not (REPO.parent / "shared" / "data" / "kitti").is_dir():
+        return None
+    if not out.is_file():
+        models = [f"{PRESETS[k]} (new)={p}" for k, p in ckpts.items()]
+        models += [f"{PRESETS[k]} (previous)={shipped / f'{k}.safetensors'}" for k in PRESETS
+                   if (shipped / f"{k}.safetensors").is_file()]  # fmt: skip
+        cmd = [sys.executable, str(REPO / "benchmarks" / "real_scans.py"), "--models", *models, "--out", str(out)]
+        subprocess.run(cmd, check=True, cwd=REPO)
+    return out.read_text()
+
+
 def evaluate(ckpt: Path, data: Path, out: Path, frames_limit: int | None) -> pd.DataFrame:
     if not (out / "metrics.csv").is_file():
         cmd = [sys.executable, "-m", "workbench.evaluate", "--data", str(data), "--split", "val", "--checkpoint",
@@ -175,10 +211,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--precise-bn", type=int, default=64, help="training frames for precise BN (0 = keep the EMA)")
     p.add_argument("--swa-from", type=int, help="average the snapshots from this iteration on (default: half the "
                    "shipped iteration; 0 = the snapshot alone)")  # fmt: skip
+    p.add_argument("--select", type=Path, help="selection set that picks final weights or SWA (default: "
+                   "WORK/sim_select; the final models need it)")  # fmt: skip
     args = p.parse_args(argv)
     work: Path = args.work
     tag = f"iter_{args.iteration:06d}" if args.iteration else "model"
-    ckpts, logs, metrics, train_cfgs, alone, averaged = {}, {}, {}, {}, {}, {}
+    select: Path = args.select or work / "sim_select"
+    ckpts, logs, metrics, train_cfgs, alone, averaged, chosen = {}, {}, {}, {}, {}, {}, {}
     for preset, title in PRESETS.items():
         run = work / f"run_{preset}"
         ckpt = run / f"{tag}.safetensors"
@@ -200,10 +239,22 @@ def main(argv: Sequence[str] | None = None) -> int:
             if not args.precise_bn:
                 raise SystemExit("model_card: averaged weights need recomputed BatchNorm statistics (--precise-bn > 0)")
             name = f"{preset}_{tag}_swa{swa_from}_pbn{args.precise_bn}.safetensors"
-            ckpt = swa(snaps, work, work / "export" / name, args.precise_bn)
-            averaged[preset] = [int(p.stem.split("_")[1]) if p.stem.startswith("iter_") else it for p in snaps]
-            alone[f"{title}, iteration {it} alone (not shipped)"] = evaluate(
-                plain, work / "sim_val", work / f"eval_{plain.stem}", args.frames_limit
+            averaged_ckpt = swa(snaps, work, work / "export" / name, args.precise_bn)
+            ckpt, other = averaged_ckpt, plain
+            if tag == "model":  # the final models: final weights or SWA, by the selection rule
+                if not (select / "ImageSets" / "val.txt").is_file():
+                    raise SystemExit(f"model_card: no selection set {select} (bash scripts/train_demo_models.sh makes it)")
+                cands = {"final": plain, "SWA": averaged_ckpt}
+                pick, means = choose(
+                    {k: evaluate(c, select, work / f"select_{c.stem}", args.frames_limit) for k, c in cands.items()}
+                )
+                chosen[preset] = (pick, means)
+                ckpt, other = cands[pick], cands["SWA" if pick == "final" else "final"]
+            if ckpt == averaged_ckpt:
+                averaged[preset] = [int(p.stem.split("_")[1]) if p.stem.startswith("iter_") else it for p in snaps]
+            label = f"iteration {it} alone" if other == plain else "SWA"
+            alone[f"{title}, {label} (not shipped)"] = evaluate(
+                other, work / "sim_val", work / f"eval_{other.stem}", args.frames_limit
             )
         else:
             ckpt = plain
@@ -222,6 +273,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     timing = bench(ckpts, work / f"bench_{ckpts['pop_rcnn_v_lite'].stem}.json", args.threads)
 
     args.out.mkdir(parents=True, exist_ok=True)
+    real = real_scans(ckpts, args.out, work / f"real_scans_{ckpts['pop_rcnn_v_lite'].stem}.md")
     plot_curves(logs, total, args.out / "training_curves.png")
     save_figure(plot_range_comparison(metrics), args.out / "range_breakdown.png")
     for preset, ckpt in ckpts.items():
@@ -237,11 +289,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     cmp = compare_runs({short[a]: ma, short[b]: mb})
     train_counts, val_counts = class_counts(work / "sim_train", "train"), class_counts(work / "sim_val", "val")
     hours = {t: lg["seconds"].sum() / 3600 for t, lg in logs.items()}
-    pop = ma[(ma.metric == "kitti_3d_r40") & (ma.difficulty == "Moderate")]
     status = []
     for c, target in TARGETS.items():
-        sel = pop[(pop.category == c) & (pop.iou == MATCH_IOU[c])]
-        v = float(sel.value.iloc[0]) if len(sel) else float("nan")
+        v = moderate_ap(ma, c)
         status.append(f"| {c} | {target:.0f} | {fmt(v)} | {'**met**' if v >= target else 'not yet'} |")
     res = timing["results"]
     time_rows = "\n".join(
@@ -255,13 +305,31 @@ def main(argv: Sequence[str] | None = None) -> int:
         if tag == "model"
         else f"**interim snapshots at iteration {iteration} of {total}** — training is not finished"
     )
-    if averaged:
+    if "pop_rcnn_v_lite" in averaged:
         state += "; weights averaged over the snapshots at iterations " + ", ".join(
             map(str, averaged["pop_rcnn_v_lite"])
         )
     frames_note = f"the first {args.frames_limit} frames of " if args.frames_limit else ""
     swa_text = ""
-    if averaged:
+    if chosen:
+        n_select = len((select / "ImageSets" / "val.txt").read_text().split())
+        select_cfg = select / "sim_config.json"
+        select_seed = json.loads(select_cfg.read_text())["seed"] if select_cfg.is_file() else "?"
+        swa_text = f"""### Final weights or SWA
+
+Two candidates per model: the final weights, and the mean of the snapshots from half the schedule on (stochastic weight
+averaging, Izmailov et al. 2018: `python -m detector.train.swa --checkpoints RUN/iter_*.safetensors --data WORK/sim_train
+--frames {args.precise_bn} --out OUT.safetensors`). The rule that picks one was fixed in `scripts/model_card.py`
+(`choose`) before the runs ended: the higher mean 3D AP R40 Moderate over Car, Pedestrian and Cyclist on a selection
+set of its own ({n_select} frames, `python -m detector.data.sim --out WORK/sim_select --frames {n_select} --seed {select_seed}
+--split-val 1`), never on the validation set below; a tie ships the final weights.
+
+| model | final | SWA | shipped |
+|---|---:|---:|---|
+""" + "\n".join(
+            f"| {PRESETS[k]} | {m['final']:.2f} | {m['SWA']:.2f} | {pick} |" for k, (pick, m) in chosen.items()
+        ) + "\n\nThe KITTI table lists the candidate not shipped for comparison.\n\n"
+    elif averaged:
         snaps_txt = ", ".join(map(str, averaged["pop_rcnn_v_lite"]))
         swa_text = f"""The shipped weights are the mean of each run's snapshots at iterations {snaps_txt} (stochastic weight
 averaging, Izmailov et al. 2018: `python -m detector.train.swa --checkpoints RUN/iter_*.safetensors --data WORK/sim_train
@@ -271,6 +339,14 @@ At a high learning rate each snapshot carries a bias of its own in z and heading
 table lists the last snapshot alone for comparison.
 
 """
+    real_text = (
+        "`python benchmarks/real_scans.py` on the labelled real scans of `../shared/data/kitti` (range x 0–70.4 m,\n"
+        "|y| < 40 m; recall per class at BEV IoU 0.5 and at the KITTI 3D IoU, confident (score ≥ 0.5) unmatched\n"
+        "detections in the camera image per frame), the new models beside the previous ones. Goal of issue 19: Car\n"
+        "recall at 3D IoU 0.7 ≥ 50 %, ≤ 2 confident unmatched detections per frame.\n\n" + real
+        if real
+        else "The real KITTI scans of `../shared/data` were not available: `python benchmarks/real_scans.py` not run."
+    )
     card = f"""# Demo models
 
 Two detectors trained by this project on its own simulated LiDAR ({state}), shipped so that `inspect`, `serve`,
@@ -348,7 +424,7 @@ Waymo results.
 
 {kitti_table({**metrics, **alone})}
 
-Acceptance targets of issue 11 (POP-RCNN-V lite, Moderate):
+Acceptance targets of issue 19 (POP-RCNN-V lite, Moderate):
 
 | class | target | measured | |
 |---|---:|---:|---|
@@ -362,6 +438,10 @@ range by the 3D distance of the box centre. The difference POP − Voxel is repo
 {range_table(cmp, 'POP', 'Voxel')}
 
 ![AP by range](range_breakdown.png)
+
+## Real KITTI scans
+
+{real_text}
 
 ## CPU inference time per frame
 

@@ -55,7 +55,8 @@ main() {
   fi
 
   mkdir -p "$work"
-  # 1. data: 3000 training frames (seed 2026) and a separate 200-frame validation set (seed 7), HDL-64E-like sensor.
+  # 1. data: 3000 training frames (seed 2026), a separate 200-frame validation set (seed 7) and a 100-frame selection
+  #    set (seed 11), HDL-64E-like sensor.
   if [[ ! -f "$work/sim_train/ImageSets/train.txt" ]]; then
     $py -m detector.data.sim --out "$work/sim_train" --frames 3000 --seed 2026 --split-val 0 --workers 2
   fi
@@ -64,6 +65,10 @@ main() {
   fi
   if [[ ! -f "$work/sim_val/ImageSets/val.txt" ]]; then
     $py -m detector.data.sim --out "$work/sim_val" --frames 200 --seed 7 --split-val 1 --workers 2
+  fi
+  # the selection set that picks final weights or SWA (scripts/model_card.py), apart from the validation set
+  if [[ ! -f "$work/sim_select/ImageSets/val.txt" ]]; then
+    $py -m detector.data.sim --out "$work/sim_select" --frames 100 --seed 11 --split-val 1 --workers 2
   fi
 
   if [[ -f "$parked/data_fingerprint.txt" && "$(fingerprint)" != "$(cat "$parked/data_fingerprint.txt")" ]]; then

@@ -66,7 +66,7 @@ def test_model_card_from_two_runs(tmp_path: Path, capsys: pytest.CaptureFixture[
     a, b = (float(t.loc[(t[list(sel)] == pd.Series(sel)).all(axis=1), "value"].iloc[0]) for t in (pop, vox))
     car_l2 = next(r for r in rows if r.startswith("| Car | LEVEL_2 | all |"))
     assert f"{a - b:+.2f}" in car_l2
-    assert "| Car | 75 |" in text and "not yet" in text  # the acceptance status is read, not assumed
+    assert "| Car | 85 |" in text and "not yet" in text  # the acceptance status is read, not assumed
     assert "CPU inference time per frame" in text and "| POP-RCNN-V lite |" in text
     # --swa-from 0: the snapshot alone, with recomputed BatchNorm statistics
     out0 = tmp_path / "models0"
@@ -78,3 +78,44 @@ def test_model_card_from_two_runs(tmp_path: Path, capsys: pytest.CaptureFixture[
         raw = load_checkpoint(work / f"run_{preset}" / "iter_000002.safetensors").state_dict()
         shipped = load_checkpoint(out0 / f"{preset}.safetensors").state_dict()
         assert all(torch.equal(raw[k], v) for k, v in shipped.items() if "running" not in k and "num_batches" not in k)
+
+    # the final models: final weights or SWA, picked by the fixed rule on the selection set (not the validation set)
+    outf = tmp_path / "models_final"
+    with pytest.raises(SystemExit, match="no selection set"):
+        card.main(["--work", str(work), "--out", str(outf), "--threads", "1"])
+    _write_frames(work / "sim_select", 2)
+    assert card.main(["--work", str(work), "--out", str(outf), "--threads", "1"]) == 0
+    textf = (outf / "README.md").read_text()
+    assert "### Final weights or SWA" in textf and "final models (end of the schedule)" in textf
+    assert "## Real KITTI scans" in textf and "| Car recall 3D 0.7 (%) |" in textf and "lite (new) |" in textf
+    for preset, title in card.PRESETS.items():
+        cands = {"final": f"{preset}_model_pbn64", "SWA": f"{preset}_model_swa1_pbn64"}
+        scores = {k: pd.read_csv(work / f"select_{stem}" / "metrics.csv") for k, stem in cands.items()}
+        pick, means = card.choose(scores)
+        assert f"| {title} | {means['final']:.2f} | {means['SWA']:.2f} | {pick} |" in textf
+        shipped = load_checkpoint(outf / f"{preset}.safetensors").state_dict()
+        expect = load_checkpoint(work / "export" / f"{cands[pick]}.safetensors").state_dict()
+        assert all(torch.equal(v, expect[k]) for k, v in shipped.items())
+        other = "iteration 2 alone" if pick == "SWA" else "SWA"
+        assert f"| {title}, {other} (not shipped) |" in textf
+
+
+def test_the_selection_rule() -> None:
+    """The highest mean Moderate 3D AP over Car, Pedestrian and Cyclist wins; a missing class counts 0; a tie goes to
+    the first candidate."""
+    card = _load_script()
+
+    def table(car: float, ped: float | None, cyc: float) -> pd.DataFrame:
+        rows = [("Car", car), ("Pedestrian", ped), ("Cyclist", cyc), ("Car", 99.0)]
+        return pd.DataFrame(
+            [
+                {"metric": "kitti_3d_r40", "category": c, "difficulty": "Moderate" if k < 3 else "Easy",
+                 "iou": card.MATCH_IOU[c], "value": v}
+                for k, (c, v) in enumerate(rows) if v is not None
+            ]
+        )  # fmt: skip
+
+    pick, means = card.choose({"final": table(80, 50, 70), "SWA": table(79, 52, 70)})
+    assert pick == "SWA" and means == pytest.approx({"final": 200 / 3, "SWA": 201 / 3})
+    assert card.choose({"final": table(80, 50, 70), "SWA": table(80, 50, 70)})[0] == "final"
+    assert card.choose({"final": table(80, 50, 70), "SWA": table(90, None, 90)})[0] == "final"  # 60 < 66.7
