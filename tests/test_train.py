@@ -30,7 +30,8 @@ from detector.roi_targets import canonical_targets, corner_loss, rcnn_losses, sa
 from detector.rpn_targets import assign_anchor_targets, nearest_bev_iou, rpn_losses
 from detector.stages import GroundTruth, PointBatch
 from detector.train.augment import AugmentConfig, GtDatabase, augment, build_gt_database, gt_sample
-from detector.train.loop import TrainConfig, build_parser, train
+from detector.train.data import TrainDataset
+from detector.train.loop import Dist, TrainConfig, _batches, build_parser, iters_per_epoch, train
 from detector.train.loop import main as train_main
 from workbench.train import main as workbench_train
 from workbench.training import kitti_validation
@@ -312,10 +313,15 @@ def test_tiny_model_overfits_four_frames(tiny_data: Path, tmp_path: Path) -> Non
 
 
 def test_resume_reproduces_the_uninterrupted_run(tiny_data: Path, tmp_path: Path) -> None:
+    # With dropout in the head (the presets have 0.3), whose masks come from the global RNG, and a resume point in the
+    # middle of an epoch: a DataLoader made there drew from the global RNG, and the resumed run's masks differed.
     cfg = tiny_config()
-    tc = replace(_tc(4), augment=AugmentConfig(gt_sampling=False))  # with random flip / rotation / scaling
+    cfg = replace(cfg, head=replace(cfg.head, dropout=0.3))
+    tc = replace(_tc(6, batch_size=1), augment=AugmentConfig(gt_sampling=False))  # random flip / rotation / scaling
+    assert iters_per_epoch(len(KittiDataset(tiny_data, "train")), tc, 1) == 4
     straight = train(cfg, tiny_data, tmp_path / "a", tc, progress=False)
-    # killed after iteration 3 with the last resume point at 2: iteration 3 is trained again and logged once
+    # killed after iteration 3 with the last resume point at 2 (inside epoch 0): iteration 3 is trained again and
+    # logged once
     train(cfg, tiny_data, tmp_path / "b", replace(tc, checkpoint_every=2), progress=False, stop_after=3)
     assert len(np.genfromtxt(tmp_path / "b" / "train_log.csv", delimiter=",", names=True)) == 3
     resumed = train(cfg, tiny_data, tmp_path / "b", tc, resume=True, progress=False)
@@ -323,11 +329,22 @@ def test_resume_reproduces_the_uninterrupted_run(tiny_data: Path, tmp_path: Path
         assert torch.equal(p, q), k
     a = np.genfromtxt(tmp_path / "a" / "train_log.csv", delimiter=",", names=True)
     b = np.genfromtxt(tmp_path / "b" / "train_log.csv", delimiter=",", names=True)
-    assert np.array_equal(a["total"], b["total"]) and b["iteration"].tolist() == [1, 2, 3, 4]
+    assert np.array_equal(a["total"], b["total"]) and b["iteration"].tolist() == [1, 2, 3, 4, 5, 6]
     final = load_checkpoint(tmp_path / "a" / "model.safetensors")
     assert all(
         torch.equal(p, q) for p, q in zip(final.state_dict().values(), straight.state_dict().values(), strict=True)
     )
+
+
+def test_making_the_batches_leaves_the_global_rng_alone(tiny_data: Path) -> None:
+    """The loader of an epoch (made at its start, or at a resume point inside it) draws nothing from the global RNG."""
+    cfg = tiny_config()
+    dataset = TrainDataset(tiny_data, "train", cfg, AugmentConfig(gt_sampling=False), 0)
+    torch.manual_seed(0)
+    expected = torch.rand(3)
+    torch.manual_seed(0)
+    _batches(dataset, _tc(4), Dist(), epoch=1, skip=1)
+    assert torch.equal(torch.rand(3), expected)
 
 
 def test_resume_refuses_a_different_schedule_and_keeps_snapshots(tiny_data: Path, tmp_path: Path) -> None:
@@ -400,8 +417,7 @@ def test_torchrun_two_processes_match_gradient_accumulation(tiny_data: Path, tmp
 
     p0, p1 = load_file(str(tmp_path / "rank0.safetensors")), load_file(str(tmp_path / "rank1.safetensors"))
     # reference: one process accumulating the gradients of both ranks' micro-batches, averaged as DDP does
-    from detector.train.data import TrainDataset
-    from detector.train.loop import Dist, _batches, _optimizer
+    from detector.train.loop import _optimizer
 
     torch.manual_seed(tc.seed)
     ref = PopRcnn(cfg).train()

@@ -161,7 +161,12 @@ def _batches(dataset: TrainDataset, tc: TrainConfig, dist: Dist, epoch: int, ski
     sampler.set_epoch(epoch)
     idx = list(sampler)
     batches = [idx[i : i + tc.batch_size] for i in range(0, len(idx), tc.batch_size)][skip:]
-    return iter(DataLoader(dataset, batch_sampler=batches, collate_fn=collate, num_workers=tc.num_workers))
+    # A DataLoader without a generator draws its workers' base seed from the global RNG when its iterator is made, at
+    # every epoch start and at a resume point: a resumed run's dropout masks then differed from the uninterrupted run's.
+    # Its own generator, a function of (seed, epoch, rank), leaves the global RNG alone.
+    gen = torch.Generator().manual_seed((tc.seed * 1_000_003 + epoch) * 1009 + dist.rank)
+    loader = DataLoader(dataset, batch_sampler=batches, collate_fn=collate, num_workers=tc.num_workers, generator=gen)
+    return iter(loader)
 
 
 def iters_per_epoch(num_frames: int, tc: TrainConfig, world: int) -> int:
