@@ -36,6 +36,7 @@ main() {
   }
 
   if (( park )); then
+    local rows=()
     for name in "${presets[@]}"; do
       run="$work/run_$name" dest="$parked/run_$name"
       if [[ -f "$run/model.safetensors" ]]; then echo "run_$name: finished, nothing to park"; continue; fi
@@ -44,12 +45,28 @@ main() {
       flock -n 9 || { echo "error: $run: a trainer is still running; stop it first (Ctrl-C or SIGTERM)" >&2; exit 2; }
       mkdir -p "$dest"
       rm -f "$dest"/*
-      cp "$run"/{state.pt,last.safetensors,config.json,train_config.json,train_log.csv} "$dest"/
-      cp "$run"/iter_*.safetensors "$dest"/ 2>/dev/null || true
+      cp "$run"/{state.pt,last.safetensors,last.json,config.json,train_config.json,train_log.csv} "$dest"/
+      cp "$run"/iter_* "$dest"/ 2>/dev/null || true  # kept snapshots (weights and config) for the SWA
       exec 9>&-
-      echo "run_$name: parked at iteration $($py -c 'import sys, torch; print(torch.load(sys.argv[1], weights_only=True)["iteration"])' "$dest/state.pt") in $dest"
+      local at
+      at=$($py -c 'import sys, torch; print(torch.load(sys.argv[1], weights_only=True)["iteration"])' "$dest/state.pt")
+      echo "run_$name: parked at iteration $at in $dest"
+      rows+=("| \`run_$name\` | $at | $(ls "$dest" | tr '\n' ' ') |")
     done
     fingerprint > "$parked/data_fingerprint.txt"
+    {
+      echo "# Parked demo-model training (resume points)"
+      echo
+      echo "Written by \`bash scripts/train_demo_models.sh --park\` on $(date -u +%Y-%m-%d): the resume points of the demo-model"
+      echo "runs that are not finished, so that a training longer than a sitting continues on any machine."
+      echo "\`bash scripts/train_demo_models.sh [WORK_DIR]\` regenerates the data from its seeds, checks it against"
+      echo "\`data_fingerprint.txt\` (SHA-256 of the split, the labels and the GT database) and continues each run from here"
+      echo "when its own run folder has no resume point. Removed once the models ship (\`assets/models/\`)."
+      echo
+      echo "| run | iteration | files |"
+      echo "|---|---:|---|"
+      printf '%s\n' "${rows[@]}"
+    } > "$parked/README.md"
     echo "commit $parked/ to continue on another machine"
     exit 0
   fi
