@@ -14,6 +14,10 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any
 
+from detector.startup import guard_tool_start
+
+guard_tool_start()  # a tool's process: Ctrl-C / SIGTERM during its imports is one line, not a traceback
+
 if TYPE_CHECKING:
     from detector.checkpoint import load_model
     from detector.config import DetectorConfig, preset

@@ -408,23 +408,25 @@ def _listening(proc: psutil.Process) -> bool:
     return any(c.status == psutil.CONN_LISTEN for c in conns)
 
 
-def _handles_sigterm(pid: int) -> bool | None:
-    """Whether the process catches SIGTERM (``SigCgt`` of ``/proc/PID/status``): a tool does inside
-    :func:`detector.cli.run_guarded`, i.e. once its imports are done and its body runs. None where it cannot be read."""
+def _in_body(pid: int) -> bool | None:
+    """Whether the tool's body runs: it catches SIGHUP (``SigCgt`` of ``/proc/PID/status``), which only
+    :func:`detector.cli.run_guarded` does (the start-up guard of :mod:`detector.startup` catches SIGINT and SIGTERM
+    alone). None where it cannot be read."""
     try:
         status = Path(f"/proc/{pid}/status").read_text()
     except OSError:
         return None
     caught = next((line.split()[1] for line in status.splitlines() if line.startswith("SigCgt:")), None)
-    return None if caught is None else bool(int(caught, 16) >> (signal.SIGTERM - 1) & 1)
+    return None if caught is None else bool(int(caught, 16) >> (signal.SIGHUP - 1) & 1)
 
 
 def _wait_busy(proc: psutil.Process, cpu_s: float, server: bool = False) -> None:
-    """Until the tool's body runs (it catches SIGTERM: a signal during its 4-6 s CPU of imports would meet Python's
-    defaults) and it has used ``cpu_s`` seconds of CPU (work begun), has exited, or (a ``server``) serves: a server
-    whose work takes less CPU than that (a frame cropped to the camera FOV) then waits idle."""
+    """Until the tool's body runs (:func:`_in_body`: a signal during its 4-6 s CPU of imports meets the start-up
+    guard, not the run's clean-up) and it has used ``cpu_s`` seconds of CPU (work begun), has exited, or (a
+    ``server``) serves: a server whose work takes less CPU than that (a frame cropped to the camera FOV) then waits
+    idle."""
     deadline = time.monotonic() + DEADLINE_S
-    while time.monotonic() < deadline and _handles_sigterm(proc.pid) is False:
+    while time.monotonic() < deadline and _in_body(proc.pid) is False:
         try:
             if proc.status() == psutil.STATUS_ZOMBIE:  # exited (not yet reaped)
                 return

@@ -137,3 +137,66 @@ def test_mark_complete_outside_run_guarded_changes_nothing(tmp_path: Path) -> No
     env = {"PYTHONPATH": str(REPO), "PATH": "/usr/bin:/bin"}
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
     assert (p.returncode, p.stdout.strip()) == (0, "raised"), (p.returncode, p.stderr)
+
+
+# A signal during a tool's 2-4 s of imports (before run_guarded's handlers): Ctrl-C printed a KeyboardInterrupt
+# traceback from inside an import, SIGTERM ended the tool as killed (-15). detector.startup's guard makes both one line.
+def _caught(pid: int, sig: int) -> bool:
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return False
+    mask = next(line.split()[1] for line in status.splitlines() if line.startswith("SigCgt:"))
+    return bool(int(mask, 16) >> (sig - 1) & 1)
+
+
+def _torch_loaded(pid: int) -> bool:
+    return "libtorch" in Path(f"/proc/{pid}/maps").read_text()
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+@pytest.mark.parametrize("console", [False, True], ids=["python -m", "console command"])
+def test_a_signal_during_the_imports_is_one_line(tmp_path: Path, sig: signal.Signals, console: bool) -> None:
+    if console:
+        cmd, prog = [sys.executable, str(Path(sys.executable).with_name("workbench-inspect"))], "workbench-inspect"
+        if not Path(cmd[1]).is_file():
+            pytest.skip("the console commands are not installed (bash scripts/setup.sh dev installs them)")
+    else:
+        cmd, prog = [sys.executable, "-m", "workbench.inspect"], "python -m workbench.inspect"
+    frame = REPO / "assets" / "kitti_sim" / "training" / "velodyne" / "000000.bin"
+    out = tmp_path / "out.rrd"
+    argv = [*cmd, str(frame), "--rerun-save", str(out)]
+    proc = subprocess.Popen(argv, cwd=tmp_path, stderr=subprocess.PIPE, text=True)
+    try:
+        # the guard is in place once SIGTERM is caught; torch (1.5 s of imports) is not loaded yet then
+        while proc.poll() is None and not _caught(proc.pid, signal.SIGTERM):
+            pass
+        assert proc.poll() is None and not _torch_loaded(proc.pid), "the signal must land during the imports"
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=300)
+    finally:
+        proc.kill()
+    assert proc.returncode == (130 if sig == signal.SIGINT else 143), (proc.returncode, err)
+    assert err == f"{prog}: interrupted\n"
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    ("argv", "name"),
+    [
+        (["/usr/bin/python3", "-m", "workbench.inspect", "f.bin"], "python -m workbench.inspect"),
+        (["python", "-X", "importtime", "-m", "detector.train", "--help"], "python -m detector.train"),
+        (["/v/bin/python", "/v/bin/workbench-serve", "data"], "workbench-serve"),
+        (["/v/bin/python", "/v/bin/detector-sim"], "detector-sim"),
+        (["python", "-m", "pytest", "tests"], None),
+        (["python", "-m", "detectorx.tool"], None),
+        (["python", "script.py", "-m", "workbench.inspect"], None),
+        (["python", "-c", "import workbench"], None),
+        (["/usr/bin/python3", "-m", "ipykernel_launcher", "-f", "k.json"], None),
+        (["python"], None),
+    ],
+)
+def test_the_guard_knows_only_our_tools(argv: list[str], name: str | None) -> None:
+    from detector.startup import tool_name
+
+    assert tool_name(argv) == name
