@@ -33,10 +33,12 @@ class _Lines:
 
 
 class LogLines(tqdm):  # type: ignore[misc]
-    """A tqdm that writes its status as one plain line at every tenth of ``total`` (every 100 items without a total)
-    and at the end, for logs: ``predict:  40% (10/25 frame) [00:12<00:18, 0.8 frame/s]``."""
+    """A tqdm that writes its status as one plain line at every ``lines``-th part of ``total`` (default: every tenth;
+    every 100 items without a total) and at the end, for logs: ``predict:  40% (10/25 frame) [00:12<00:18, 0.8
+    frame/s]``, with the postfix (``set_postfix``) after the rate."""
 
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
+    def __init__(self, *args: Any, lines: int = 10, **kwargs: Any) -> None:
+        self._lines = max(1, int(lines))
         kwargs["file"] = _Lines(kwargs.get("file") or sys.stderr)
         # Every update is looked at (the line decides when to print); the rate is the run's average, as work that
         # arrives in bursts (a worker pool handing back several frames at once) made tqdm's moving average of the
@@ -45,17 +47,17 @@ class LogLines(tqdm):  # type: ignore[misc]
         if kwargs.get("total") is not None or (args and hasattr(args[0], "__len__")):
             kwargs.setdefault(
                 "bar_format",
-                "{desc}: {percentage:3.0f}% ({n_fmt}/{total_fmt} {unit}) [{elapsed}<{remaining}, {rate_fmt}]",
+                "{desc}: {percentage:3.0f}% ({n_fmt}/{total_fmt} {unit}) [{elapsed}<{remaining}, {rate_fmt}{postfix}]",
             )
         else:
-            kwargs.setdefault("bar_format", "{desc}: {n_fmt} {unit} [{elapsed}, {rate_fmt}]")
+            kwargs.setdefault("bar_format", "{desc}: {n_fmt} {unit} [{elapsed}, {rate_fmt}{postfix}]")
         self._shown = 0
         super().__init__(*args, **kwargs)
 
     def display(self, msg: str | None = None, pos: int | None = None) -> bool:
-        """Write the status line when the count passes the next tenth (or reaches the end), else nothing."""
+        """Write the status line when the count passes the next step (or reaches the end), else nothing."""
         total = self.total or 0
-        step = -(-total // 10) if total else 100
+        step = -(-total // self._lines) if total else 100
         if self.n == self._shown or not (self.n >= total > 0 or self.n // step > self._shown // step):
             return True
         self._line()
@@ -81,10 +83,14 @@ def progress(
     unit: str = "it",
     enabled: bool = True,
     file: Any = None,
+    initial: int = 0,
+    lines: int = 10,
 ) -> tqdm:
-    """A progress bar over ``iterable`` (or a manual one): tqdm on a terminal, :class:`LogLines` on any other
-    stream, nothing when not ``enabled``."""
+    """A progress bar over ``iterable`` (or a manual one, from ``initial``): tqdm on a terminal, :class:`LogLines`
+    (``lines`` status lines over the whole ``total``) on any other stream, nothing when not ``enabled``."""
     out = sys.stderr if file is None else file
     is_tty = bool(getattr(out, "isatty", lambda: False)())
-    cls = tqdm if is_tty or not enabled else LogLines
-    return cls(iterable, desc=desc, total=total, unit=unit, disable=not enabled, file=out)
+    kwargs: dict[str, Any] = dict(desc=desc, total=total, unit=unit, disable=not enabled, file=out, initial=initial)
+    if is_tty or not enabled:
+        return tqdm(iterable, **kwargs)
+    return LogLines(iterable, lines=lines, **kwargs)

@@ -67,3 +67,17 @@ def test_evaluate_reports_progress_into_a_pipe(tmp_path: Path) -> None:
     for stage in ("predict: 100% (2/2 frame)", "boxes and point counts: 100%", "KITTI AP: 100%", "Waymo AP: 100%"):
         assert any(ln.startswith(stage) for ln in lines), f"no {stage!r} line in {lines}"
     assert "\r" not in r.stderr
+
+
+def test_a_resumed_training_logs_every_percent_with_its_losses() -> None:
+    """``lines=100`` from ``initial`` (a resumed run): a line where it starts, one at every 1 % after, the postfix
+    in them."""
+    buf = io.StringIO()
+    bar = progress(desc="train", total=1000, initial=900, unit="it", file=buf, lines=100)
+    for i in range(100):
+        bar.set_postfix(loss=f"{i:.3f}")
+        bar.update(1)
+    bar.close()
+    lines = buf.getvalue().splitlines()
+    assert [ln.split("(")[1].split(" ")[0] for ln in lines] == [f"{n}/1000" for n in range(900, 1001, 10)]
+    assert lines[-1].startswith("train: 100% (1000/1000 it)") and "loss=99.000" in lines[-1]

@@ -42,7 +42,6 @@ from pathlib import Path
 import torch
 from torch import nn
 from torch.utils.data import DataLoader, DistributedSampler
-from tqdm.auto import tqdm
 
 from detector.checkpoint import load_checkpoint, save_checkpoint
 from detector.cli import (
@@ -57,6 +56,7 @@ from detector.cli import (
 from detector.config import DetectorConfig, apply_overrides, preset
 from detector.data.io import DataError, atomic_write
 from detector.model import PopRcnn
+from detector.progress import progress as progress_bar
 from detector.train.augment import AugmentConfig, GtDatabase
 from detector.train.data import TrainDataset, collate
 
@@ -274,7 +274,8 @@ def train(
             if new:
                 writer.writerow(["iteration", "epoch", "lr", *LOSS_TERMS, "seconds"])
         show = progress and dist.main
-        bar = tqdm(total=total, initial=start, desc=f"train {cfg.name}", unit="it", disable=not show)
+        # a log line at every 1 % of the schedule when stderr is a file or a pipe (nohup, the demo recipe)
+        bar = progress_bar(desc=f"train {cfg.name}", total=total, initial=start, unit="it", enabled=show, lines=100)
         it = start
         done_here = 0
         while it < total:
