@@ -120,9 +120,12 @@ main() {
     for name in "${presets[@]}"; do train_one "$name"; done
   fi
 
-  # 3. export (SWA of the snapshots from half the schedule on, precise BN), evaluation on the validation set, the model
-  #    card, all into assets/models/ (scripts/model_card.py).
+  # 3. export (final weights or SWA of the snapshots from half the schedule on, picked on the selection set; precise
+  #    BN), evaluation on the validation set, the model card, all into assets/models/ (scripts/model_card.py).
   $py scripts/model_card.py --work "$work"
+  if [[ -d "$parked" ]]; then
+    echo "the models are shipped: the parked resume points in $parked/ can go (git rm -r $parked)"
+  fi
 }
 
 main "$@"
