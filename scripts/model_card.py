@@ -12,14 +12,16 @@ with the higher mean 3D AP R40 Moderate over Car, Pedestrian and Cyclist ships (
 fixed before any validation number of these runs was seen (:func:`choose`). Then, for both presets side by side, it
 
 1. evaluates each exported checkpoint on ``WORK/sim_val`` with ``python -m workbench.evaluate`` (kept in
-   ``WORK/eval_<export>/``; skipped when its ``metrics.csv`` exists), and with SWA the snapshot alone too, for
-   reference;
+   ``WORK/eval_<export>/``; skipped when its ``metrics.csv`` exists), and the candidate not shipped (the snapshot
+   alone, or SWA) too, for reference;
 2. measures CPU inference time per frame with ``benchmarks/bench_detector.py`` on the shipped demo frame;
 3. plots the training curves from ``train_log.csv`` (``training_curves.png``) and the Waymo-style AP by range
    (``range_breakdown.png``);
-4. copies the checkpoints into ``assets/models/`` and writes ``README.md``: data, commands, training time, the KITTI
-   3D AP R40 table, the Waymo-style range breakdown with POP − Voxel per cell, timings, and where the acceptance
-   targets of issue 19 stand.
+4. runs ``benchmarks/real_scans.py`` on the real labelled scans of ``../shared/data`` (when present), the new models
+   beside the ones they replace;
+5. copies the checkpoints into ``assets/models/`` and writes ``README.md``: data, commands, training time, the choice
+   between final weights and SWA, the KITTI 3D AP R40 table, the Waymo-style range breakdown with POP − Voxel per
+   cell, the real-scan report, timings, and where the acceptance targets of issue 19 stand.
 """
 
 from __future__ import annotations
