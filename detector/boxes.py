@@ -254,44 +254,26 @@ def _pair_index(a: Tensor, b: Tensor, *, upper: bool = False) -> tuple[Tensor, T
 
 
 _NMS_BLOCK = 128
-"""Boxes per step of :func:`nms_bev`'s greedy scan: the exact IoU is computed for one block's live boxes at a time."""
+"""Boxes per step of :func:`nms_bev`'s greedy scan: the pairs of a block's live boxes are found and tested together."""
 
 _DENSE_PAIRS_MAX = 8192
-"""Up to this many boxes, :func:`_self_pairs` tests pairs by blocked dense distances (the grid of :func:`_pair_index`
-was 6× slower for the 4096 proposals of a training step when every block still met all later boxes); above it the
-grid, linear in the pairs found, wins."""
+"""Up to this many boxes, :func:`nms_bev` finds a block's pairs by a dense distance test against the boxes still
+unsuppressed; above it, all pairs come up front from the grid of :func:`_pair_index`, linear in the pairs found."""
 
 
-def _self_pairs(boxes: Tensor, block: int = 256) -> tuple[Tensor, Tensor]:
-    """Pairs ``i < j`` of ``boxes`` whose circumscribed BEV circles overlap (the pairs :func:`_pair_index` returns with
-    ``upper=True``, in no particular order), with the same float32 test and margin.
-
-    The boxes are sorted by x; each block of ``block`` of them is tested densely against the boxes after it whose x
-    lies within reach (the block's last x plus its largest radius plus the largest radius of all, with a margin), not
-    against all the rest. On 4096 proposal-like boxes (40 clusters, 1 thread): 25 ms against 77 ms, the same pairs.
-    """
-    n = boxes.shape[0]
-    if n > _DENSE_PAIRS_MAX:
-        return _pair_index(boxes, boxes, upper=True)
+def _circle_table(boxes: Tensor) -> tuple[Tensor, Tensor]:
+    """BEV centres about their mean and circumscribed radii, float32 (the pair test of :func:`_pair_index`)."""
     xy = boxes[:, 0:2].double()
-    xy = (xy - xy.mean(dim=0)).float()
-    r = (boxes[:, 3:5].double().norm(dim=1) / 2).float()
-    by_x = torch.argsort(xy[:, 0], stable=True)
-    xy, r = xy.index_select(0, by_x), r.index_select(0, by_x)
-    x = xy[:, 0].contiguous()
-    r_all = float(r.max())
-    ii, jj = [], []
-    for s in range(0, n, block):
-        e = min(n, s + block)
-        reach = float(x[e - 1]) + (float(r[s:e].max()) + r_all) * (1 + 1e-4) + 1e-3
-        hi = max(e, int(torch.searchsorted(x, x.new_tensor([reach]), right=True)))
-        d2 = torch.cdist(xy[s:e], xy[s:hi], compute_mode="donot_use_mm_for_euclid_dist").square_()
-        lim = (r[s:e, None] + r[None, s:hi]).mul_(1 + 1e-5).add_(1e-4).square_()
-        ij = (d2 <= lim).triu_(1).nonzero()
-        ii.append(ij[:, 0] + s)
-        jj.append(ij[:, 1] + s)
-    a, b = by_x.index_select(0, torch.cat(ii)), by_x.index_select(0, torch.cat(jj))
-    return torch.minimum(a, b), torch.maximum(a, b)
+    return (xy - xy.mean(dim=0)).float(), (boxes[:, 3:5].double().norm(dim=1) / 2).float()
+
+
+def _live_pairs(xy: Tensor, r: Tensor, live: Tensor, rest: Tensor) -> tuple[Tensor, Tensor]:
+    """Pairs ``(i, j)``, ``i`` in ``live``, ``j`` in ``rest`` with ``j > i``, whose circumscribed BEV circles overlap
+    (the float32 test and margin of :func:`_pair_index`); grouped by ``i`` in the order of ``live``."""
+    d2 = torch.cdist(xy[live], xy[rest], compute_mode="donot_use_mm_for_euclid_dist").square_()
+    lim = (r[live, None] + r[None, rest]).mul_(1 + 1e-5).add_(1e-4).square_()
+    li, rj = ((d2 <= lim) & (rest[None, :] > live[:, None])).nonzero(as_tuple=True)
+    return live[li], rest[rj]
 
 
 def _overlap_upper_bound(boxes: Tensor, i: Tensor, j: Tensor) -> Tensor:
@@ -391,10 +373,9 @@ def nms_bev(
 
     Boxes are visited by descending score (ties by index); a box is kept unless a kept box overlaps it with
     IoU > ``iou_thresh``. Only the ``pre_max`` best-scoring boxes take part; at most ``post_max`` are returned.
-    Same result as the brute-force definition; exact IoU is computed only for pairs whose cheap overlap bound allows an
-    IoU above the threshold, among the pairs whose circumscribed circles overlap (:func:`_self_pairs`), and whose
-    higher-scoring box is not yet suppressed when the scan reaches its block (4096 clustered boxes, 1 thread: 96 ms,
-    281 ms when every such pair got its exact IoU up front).
+    Same result as the brute-force definition. The scan goes a block of boxes at a time and looks only at the pairs of
+    boxes not yet suppressed (neither a suppressed box nor its pairs can change the kept list): whose circumscribed
+    circles overlap, then whose cheap overlap bound allows an IoU above the threshold, then their exact IoU.
 
     Returns:
         LongTensor of kept indices into ``boxes``, ordered by descending score.
@@ -410,22 +391,19 @@ def nms_bev(
         order = order[:pre_max]
     cand = boxes[order]
     n = cand.shape[0]
-    i, j = _self_pairs(cand)
-    if i.numel():
-        # Upper bound on IoU from each box clipped to the other's bounds in its frame: skip pairs that cannot exceed it
-        # (with a margin for the float32 rounding of the bound).
-        area = _areas(cand).float()
-        inter_ub = _overlap_upper_bound(cand, i, j)
-        iou_ub = inter_ub / (area[i] + area[j] - inter_ub).clamp_min(1e-8)
-        maybe = iou_ub > iou_thresh - 1e-3
-        i, j = i[maybe], j[maybe]
-    # Greedy scan over a CSR list of candidate edges (i -> j, i < j), a block of boxes at a time: the exact IoU of a
-    # block's edges is computed only for the boxes not yet suppressed when the block starts (every kept box is among
-    # them, so the kept list is the brute-force one), and the scan stops at post_max.
-    i_np, j_np = i.cpu().numpy(), j.cpu().numpy()
-    srt = np.lexsort((j_np, i_np))
-    i_np, j_np = i_np[srt], j_np[srt]
-    starts = np.searchsorted(i_np, np.arange(n + 1))
+    area = _areas(cand).float()
+    dense = n <= _DENSE_PAIRS_MAX
+    if dense:
+        xy, r = _circle_table(cand)
+    else:  # every pair up front (grid search), as a CSR list of edges i -> j, i < j
+        pi, pj = _pair_index(cand, cand, upper=True)
+        srt = np.lexsort((pj.cpu().numpy(), pi.cpu().numpy()))
+        pi_np, pj_np = pi.cpu().numpy()[srt], pj.cpu().numpy()[srt]
+        starts = np.searchsorted(pi_np, np.arange(n + 1))
+    # Greedy scan a block of boxes at a time. Only the boxes of the block not yet suppressed ("live") matter, and only
+    # their pairs with boxes not yet suppressed: those are found (circle test), thinned by a cheap overlap bound (with
+    # a margin for its float32 rounding) and given their exact IoU; every kept box is live, so the kept list is the
+    # brute-force one. The scan stops at post_max.
     suppressed = np.zeros(n, dtype=bool)
     kept: list[int] = []
     limit = n if post_max is None else post_max
@@ -434,22 +412,30 @@ def nms_bev(
         live = np.flatnonzero(~suppressed[b0:b1]) + b0
         if live.size == 0:
             continue
-        counts = starts[live + 1] - starts[live]
-        first = np.cumsum(counts) - counts  # where each live box's edges begin in this block's edge list
-        rows = np.repeat(starts[live] - first, counts) + np.arange(int(counts.sum()))
-        hits = np.zeros(0, dtype=bool)
-        if rows.size:
-            ei = torch.as_tensor(i_np[rows], device=device)
-            ej = torch.as_tensor(j_np[rows], device=device)
-            hits = (_iou_pairs(cand[ei], cand[ej], three_d=False) > iou_thresh).cpu().numpy()
-        for t, k in enumerate(live.tolist()):
+        if dense:
+            rest = np.flatnonzero(~suppressed[b0:]) + b0
+            ei, ej = _live_pairs(xy, r, torch.as_tensor(live, device=device), torch.as_tensor(rest, device=device))
+        else:
+            counts = starts[live + 1] - starts[live]
+            rows = np.repeat(starts[live] - (np.cumsum(counts) - counts), counts) + np.arange(int(counts.sum()))
+            ei, ej = torch.as_tensor(pi_np[rows], device=device), torch.as_tensor(pj_np[rows], device=device)
+        if ei.numel():
+            inter_ub = _overlap_upper_bound(cand, ei, ej)
+            maybe = inter_ub / (area[ei] + area[ej] - inter_ub).clamp_min(1e-8) > iou_thresh - 1e-3
+            ei, ej = ei[maybe], ej[maybe]
+        if ei.numel():
+            hit = _iou_pairs(cand[ei], cand[ej], three_d=False) > iou_thresh
+            ei_np, ej_np = ei[hit].cpu().numpy(), ej[hit].cpu().numpy()  # grouped by i in the order of live
+        else:
+            ei_np = ej_np = np.zeros(0, dtype=np.int64)
+        bounds = np.searchsorted(ei_np, live, side="left"), np.searchsorted(ei_np, live, side="right")
+        for k, lo, hi in zip(live.tolist(), *bounds, strict=True):
             if suppressed[k]:
                 continue
             kept.append(k)
             if len(kept) >= limit:
                 return order[torch.as_tensor(kept, dtype=torch.long, device=device)]
-            sl = slice(int(first[t]), int(first[t] + counts[t]))
-            suppressed[j_np[rows[sl]][hits[sl]]] = True
+            suppressed[ej_np[lo:hi]] = True
     return order[torch.as_tensor(kept, dtype=torch.long, device=device)]
 
 

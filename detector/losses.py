@@ -23,7 +23,17 @@ def smooth_l1(x: Tensor, beta: float) -> Tensor:
 
 
 def sigmoid_focal_loss(logits: Tensor, targets: Tensor, alpha: float = 0.25, gamma: float = 2.0) -> Tensor:
-    """Elementwise focal loss: BCE-with-logits × α_t × (1 − p_t)^γ."""
+    """Elementwise focal loss: BCE-with-logits × α_t × (1 − p_t)^γ.
+
+    ``targets`` of dtype bool (hard labels, the RPN's one-hot) take a shorter path with the same values: with
+    ``z = −x`` for a positive and ``x`` for a negative, ``1 − p_t = sigmoid(z)`` and the BCE is ``softplus(z)``, so the
+    loss is ``α_t · sigmoid(z)^γ · softplus(z)`` (five elementwise passes over the (B, anchors, classes) tensor instead
+    of eleven).
+    """
+    if targets.dtype == torch.bool:
+        z = torch.where(targets, -logits, logits)
+        alpha_t = torch.where(targets, alpha, 1.0 - alpha).to(logits.dtype)
+        return alpha_t * torch.sigmoid(z).pow(gamma) * F.softplus(z)
     p = torch.sigmoid(logits)
     alpha_t = targets * alpha + (1 - targets) * (1 - alpha)
     pt = targets * (1 - p) + (1 - targets) * p  # 1 - p_t

@@ -152,14 +152,17 @@ def rpn_losses(
     """
     b = cls_preds.shape[0]
     positives = labels > 0
-    negatives = labels == 0
     pos_norm = positives.sum(dim=1, keepdim=True).float().clamp_min(1.0)
-    cls_w = (negatives.float() + positives.float()) / pos_norm
-    reg_w = positives.float() / pos_norm
-    one_hot = F.one_hot(labels.clamp_min(0), num_classes + 1)[..., 1:].to(cls_preds.dtype)
+    cls_w = (labels >= 0).float() / pos_norm  # positives and negatives; -1 (ignored) weighs 0
+    classes = torch.arange(1, num_classes + 1, device=labels.device)
+    one_hot = labels[..., None] == classes  # bool: the focal loss's short path
     cls = (sigmoid_focal_loss(cls_preds, one_hot) * cls_w[..., None]).sum() / b
-    p, t = _sin_difference(box_preds, box_targets)
+    # The box and direction terms weigh only positive anchors (OpenPCDet's reg_weights): they are computed on those
+    # alone (about 1 % of the anchors), not on every anchor times a weight of 0.
+    pos = positives.nonzero(as_tuple=True)
+    reg_w = (1.0 / pos_norm).expand_as(labels)[pos]
+    p, t = _sin_difference(box_preds[pos], box_targets[pos])
     loc = (smooth_l1(p - t, 1.0 / 9.0).sum(dim=-1) * reg_w).sum() / b
-    ce = F.cross_entropy(dir_preds.reshape(-1, dir_preds.shape[-1]), dir_targets.reshape(-1), reduction="none")
-    direction = (ce.view_as(reg_w) * reg_w).sum() / b
+    ce = F.cross_entropy(dir_preds[pos], dir_targets[pos], reduction="none")
+    direction = (ce * reg_w).sum() / b
     return {"rpn_cls": cls * cls_weight, "rpn_loc": loc * loc_weight, "rpn_dir": direction * dir_weight}

@@ -265,17 +265,26 @@ def test_nms_scan_block_does_not_change_the_kept_list(monkeypatch: pytest.Monkey
         )
 
 
-@pytest.mark.parametrize("block", [7, 1024])
-def test_dense_pairs_equal_grid_pairs(block: int) -> None:
-    """The dense pair test of NMS finds exactly the pairs of the grid search it replaced (block edges included)."""
+@pytest.mark.parametrize("part", ["all", "subsets"])
+def test_dense_pairs_equal_grid_pairs(part: str) -> None:
+    """The dense pair test of a scan block finds exactly the pairs of the grid search (``j > i``, ``i`` live, ``j``
+    among the rest), also far from the origin where the float32 test must not lose pairs."""
     boxes, _ = clustered(12, 25, seed=3)
     far = boxes.clone()
-    far[:, 0] += 500.0  # centres far from the origin: the float32 test must not lose pairs
+    far[:, 0] += 500.0
     for b in (boxes, far, torch.cat([boxes, far])):
-        i, j = B._self_pairs(b, block=block)
+        n = b.shape[0]
+        live, rest = torch.arange(n), torch.arange(n)
+        if part == "subsets":
+            live, rest = torch.arange(40, 120), torch.arange(60, n)[torch.arange(60, n) % 3 != 0]
+        xy, r = B._circle_table(b)
+        i, j = B._live_pairs(xy, r, live, rest)
         gi, gj = B._pair_index(b, b, upper=True)
-        assert bool((i < j).all())
-        assert sorted(zip(i.tolist(), j.tolist(), strict=True)) == sorted(zip(gi.tolist(), gj.tolist(), strict=True))
+        sel = torch.isin(gi, live) & torch.isin(gj, rest)
+        assert bool((i < j).all()) and bool((i[1:] >= i[:-1]).all())  # grouped by i, in live's order
+        assert sorted(zip(i.tolist(), j.tolist(), strict=True)) == sorted(
+            zip(gi[sel].tolist(), gj[sel].tolist(), strict=True)
+        )
         assert i.numel() > 0
 
 
