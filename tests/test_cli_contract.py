@@ -411,13 +411,29 @@ def _listening(proc: psutil.Process) -> bool:
 def _in_body(pid: int) -> bool | None:
     """Whether the tool's body runs: it catches SIGHUP (``SigCgt`` of ``/proc/PID/status``), which only
     :func:`detector.cli.run_guarded` does (the start-up guard of :mod:`detector.startup` catches SIGINT and SIGTERM
-    alone). None where it cannot be read."""
+    alone). A tool started with SIGHUP ignored (``nohup``) keeps ignoring it; for one, catching SIGTERM is all there is
+    to see. None where it cannot be read."""
     try:
         status = Path(f"/proc/{pid}/status").read_text()
     except OSError:
         return None
-    caught = next((line.split()[1] for line in status.splitlines() if line.startswith("SigCgt:")), None)
-    return None if caught is None else bool(int(caught, 16) >> (signal.SIGHUP - 1) & 1)
+    masks = {k: int(v, 16) for k, _, v in (line.partition(":\t") for line in status.splitlines()) if k in MASKS}
+    if len(masks) < 2:
+        return None
+    sig = signal.SIGTERM if masks["SigIgn"] >> (signal.SIGHUP - 1) & 1 else signal.SIGHUP
+    return bool(masks["SigCgt"] >> (sig - 1) & 1)
+
+
+MASKS = ("SigCgt", "SigIgn")
+
+
+def _hangup_default() -> list[str]:
+    """A command prefix that starts the tool with SIGHUP at its default (``env --default-signal``, GNU coreutils 8.31+),
+    so that :func:`_in_body` sees the body even when the tests run under ``nohup``; empty where ``env`` cannot."""
+    env = shutil.which("env")
+    if env and subprocess.run([env, "--default-signal=HUP", "true"], capture_output=True).returncode == 0:
+        return [env, "--default-signal=HUP"]
+    return []
 
 
 def _wait_busy(proc: psutil.Process, cpu_s: float, server: bool = False) -> None:
@@ -450,7 +466,7 @@ def test_interrupt_leaves_nothing(tmp_path: Path, checkpoint: Path, tool: str, s
     out = tmp_path / "out"
     out.mkdir()
     before = snapshot(data, out)
-    cmd = [sys.executable, "-m", *map(str, LONG_TOOLS[tool](data, checkpoint, out))]
+    cmd = [*_hangup_default(), sys.executable, "-m", *map(str, LONG_TOOLS[tool](data, checkpoint, out))]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     p = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     proc = psutil.Process(p.pid)
