@@ -46,7 +46,13 @@ main() {
       mkdir -p "$dest"
       rm -f "$dest"/*
       cp "$run"/{state.pt,last.safetensors,last.json,config.json,train_config.json,train_log.csv} "$dest"/
-      cp "$run"/iter_* "$dest"/ 2>/dev/null || true  # kept snapshots (weights and config) for the SWA
+      # the kept snapshots the SWA averages (from half the 6000-iteration schedule on; model_card.py's default)
+      for snap in "$run"/iter_*.safetensors; do
+        [[ -f "$snap" ]] || continue
+        local n=${snap##*/iter_}
+        n=$((10#${n%.safetensors}))
+        (( n >= 3000 )) && cp "$snap" "${snap%.safetensors}.json" "$dest"/
+      done
       exec 9>&-
       local at
       at=$($py -c 'import sys, torch; print(torch.load(sys.argv[1], weights_only=True)["iteration"])' "$dest/state.pt")
