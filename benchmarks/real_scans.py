@@ -137,8 +137,10 @@ def main() -> None:
         raise SystemExit(f"no labelled frames with calibration in {', '.join(map(str, args.data))}")
     results: dict[str, Tally] = {}
     for entry in args.models:
-        name, _, source = entry.rpartition("=")
-        name = name or source
+        # LABEL=CHECKPOINT, split at the first "=" (a file whose own path holds "=" is taken whole)
+        name, _, source = entry.partition("=")
+        if Path(entry).is_file() or not source:
+            name = source = entry
         model = open_model(str(DEMO_MODELS.get(source, source)), warn_prefix="")  # a demo name or a checkpoint file
         results[name] = tally = Tally()
         for fr in frames:
