@@ -12,6 +12,7 @@ import pandas as pd
 import pytest
 import torch
 
+import workbench.evaluate
 import workbench.session
 from detector.checkpoint import save_checkpoint
 from detector.model import PopRcnn
@@ -130,3 +131,42 @@ def test_sharded_evaluation_with_torchrun(setup: tuple[Path, Path], tmp_path: Pa
     for name in ("000000.txt", "000003.txt"):
         assert (sharded / "predictions" / name).read_text() == (single / "predictions" / name).read_text()
     assert (sharded / "metrics.csv").read_text() == (single / "metrics.csv").read_text()
+
+
+def test_evaluate_amp_bf16_runs_the_detector_in_bfloat16(
+    setup: tuple[Path, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``--amp bf16``: every frame's forward runs under bfloat16 autocast (seen inside the model), the result files
+    are written as usual, and the report says the precision."""
+    root, ckpt = setup
+    seen: list[tuple[bool, torch.dtype]] = []
+    real = workbench.evaluate.detect_points
+
+    def spy(*args, **kwargs):
+        seen.append((torch.is_autocast_enabled("cpu"), torch.get_autocast_dtype("cpu")))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(workbench.evaluate, "detect_points", spy)
+    out = tmp_path / "amp"
+    args = ["--data", str(root), "--checkpoint", str(ckpt), "--quiet", "--no-figures"]
+    assert evaluate_main([*args, "--amp", "bf16", "--out", str(out)]) == 0
+    assert seen == [(True, torch.bfloat16)] * 4
+    assert len(list((out / "predictions").glob("*.txt"))) == 4
+    assert "under bfloat16 autocast (--amp bf16)" in (out / "report.md").read_text()
+    seen.clear()
+    assert evaluate_main([*args, "--frames-limit", "1", "--out", str(tmp_path / "fp32")]) == 0
+    assert seen == [(False, torch.bfloat16)]
+
+
+def test_evaluate_amp_needs_the_detector(setup: tuple[Path, Path], tmp_path: Path, capsys) -> None:
+    root, _ = setup
+    preds = tmp_path / "preds"
+    preds.mkdir()
+    assert (
+        evaluate_main(["--data", str(root), "--predictions", str(preds), "--amp", "bf16", "--out", str(tmp_path / "o")])
+        == 2
+    )
+    err = capsys.readouterr().err.strip().splitlines()
+    prog = "python -m workbench.evaluate"
+    assert err == [f"{prog}: error: --amp sets how the detector runs: it needs the detector (not --predictions)"]
+    assert not (tmp_path / "o").exists()

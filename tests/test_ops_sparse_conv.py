@@ -490,3 +490,27 @@ def test_sparse_sequential_dispatch():
     y = seq(x)
     assert torch.equal(y.features, torch.relu(conv(x).features) + 1)
     assert torch.equal(y.indices, x.indices) and "k" in x.rulebooks
+
+
+@pytest.mark.parametrize("kind", ["subm", "strided"])
+def test_autocast_bfloat16_runs_in_bfloat16_and_matches_dense(kind):
+    """Under ``torch.autocast`` to bfloat16 (``workbench.evaluate --amp bf16``) the conv takes float32 features and
+    weights, computes in bfloat16 (its output is bfloat16, as ``nn.Conv3d``'s would be) and sums the kernel offsets
+    in float32: within bfloat16 precision of the float64 dense conv of the bfloat16-rounded inputs. Its backward
+    reaches the float32 parameters."""
+    gen = torch.Generator().manual_seed(7)
+    idx = random_sites(gen, 2, (9, 12, 10), 0.3)
+    x = SparseTensor(torch.randn(idx.shape[0], 16, generator=gen), idx, (9, 12, 10), 2)
+    conv = SubMConv3d(16, 24, 3, bias=True) if kind == "subm" else SparseConv3d(16, 24, 3, stride=2, padding=1)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        y = conv(x)
+    assert y.features.dtype == torch.bfloat16
+    y.features.float().square().sum().backward()
+    assert conv.weight.grad is not None and conv.weight.grad.dtype == torch.float32
+    assert torch.isfinite(conv.weight.grad).all() and conv.weight.grad.abs().sum() > 0
+    x64 = SparseTensor(x.features.bfloat16().double(), idx, x.spatial_shape, 2)
+    w64 = conv.weight.detach().bfloat16().double()
+    b64 = None if conv.bias is None else conv.bias.detach().bfloat16().double()
+    with single_thread():
+        ref = sample_at(dense_conv(conv, x64.dense(), w64, b64), y.indices)
+    assert 0 < rel_err(y.features.double(), ref) <= 1e-2

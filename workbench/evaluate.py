@@ -136,24 +136,39 @@ NO_MODEL = "give --predictions, --checkpoint or --preset (there is no demo model
 """The error of a scoring tool asked to run the detector when there are no weights to run (no demo model yet)."""
 
 
+AMP_CHOICES = ("none", "bf16")
+"""``--amp``: the detector in float32, or its forward under ``torch.autocast`` to bfloat16."""
+
+
 def detector_predictor(
-    model: Any, *, trace: bool = False, on_detect: Callable[[DetectedFrame], None] | None = None
+    model: Any,
+    *,
+    trace: bool = False,
+    on_detect: Callable[[DetectedFrame], None] | None = None,
+    amp: Literal["none", "bf16"] = "none",
 ) -> Predictor:
     """A :data:`Predictor` that runs ``model`` on a frame (:func:`workbench.session.detect_points`: the camera-FOV crop
     of its data config, class names) and writes its detections as KITTI result lines (:func:`detections_to_kitti`).
 
     ``on_detect`` sees each frame's :class:`~workbench.session.DetectedFrame` (named by its frame id; with its trace
-    when ``trace``), e.g. to keep the DADCS numbers of every line.
+    when ``trace``), e.g. to keep the DADCS numbers of every line. ``amp="bf16"`` runs the detector under
+    ``torch.autocast`` to bfloat16 on the model's device (matmuls and convolutions in bfloat16; the boxes come back in
+    float32), which is how its effect on the metrics is measured.
     """
+    if amp not in AMP_CHOICES:
+        raise ValueError(f"amp must be one of {', '.join(AMP_CHOICES)}, got {amp!r}")
+    device = next(iter(model.parameters())).device.type if amp != "none" else "cpu"
 
     def predict(frame: KittiFrame) -> list[KittiObject]:
         if frame.calib is None:
             raise LabelError(f"frame {frame.frame_id}: no calibration file; predictions need one for the 2D box")
-        d = detect_points(model, frame.points, frame.calib, frame.files.points, trace=trace, name=frame.frame_id)
+        with torch.autocast(device, dtype=torch.bfloat16, enabled=amp == "bf16"):
+            d = detect_points(model, frame.points, frame.calib, frame.files.points, trace=trace, name=frame.frame_id)
         if on_detect is not None:
             on_detect(d)
         det = d.detections
-        return detections_to_kitti(det.boxes.cpu().numpy(), det.scores.cpu().numpy(), d.names, frame.calib)
+        boxes, scores = det.boxes.float().cpu().numpy(), det.scores.float().cpu().numpy()  # bf16 under --amp
+        return detections_to_kitti(boxes, scores, d.names, frame.calib)
 
     return predict
 
@@ -408,6 +423,8 @@ def check_data_arguments(args: Any) -> None:
     if args.predictions is not None:
         if args.overrides:
             raise UsageError("--set changes the detector's config: it needs the detector (not --predictions)")
+        if getattr(args, "amp", "none") != "none":
+            raise UsageError("--amp sets how the detector runs: it needs the detector (not --predictions)")
         return
     check_device(args.device)
 
@@ -472,6 +489,13 @@ def _parser() -> ArgumentParser:
         help="centre distance for the Waymo range buckets: 3d (official Hypot3, default) or bev",
     )
     add_fov_argument(p, "the KITTI metrics")
+    p.add_argument(
+        "--amp",
+        choices=AMP_CHOICES,
+        default="none",
+        help="bf16: run the detector under torch.autocast to bfloat16, to measure its effect on the metrics (fast on "
+        "GPUs with bfloat16 tensor cores, slow on most CPUs; default none: float32)",
+    )
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     return p
@@ -515,7 +539,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 "missing": missing,
                 "others": others,
                 "range_mode": args.range_mode,
-                "model": model_description(args.checkpoint, args.preset) if run_model else None,
+                "model": _model_line(args) if run_model else None,
             }
             ev = evaluate_split(
                 dataset,
@@ -560,12 +584,18 @@ def _run_detector(args: Any, dataset: KittiDataset, ids: Sequence[str], pred_dir
         pred_dir = Path(shared[0])
     assert pred_dir is not None
     model = open_model_from_args(args, warn_prefix=f"{PROG}: warning: " if rank == 0 else "", no_demo=NO_MODEL)
-    predict = detector_predictor(model)
+    predict = detector_predictor(model, amp=args.amp)
     predict_split(dataset, list(ids)[rank::world], predict, out_dir=pred_dir, progress=not args.quiet and rank == 0)
     if world > 1:
         torch.distributed.barrier()
         if rank != 0:
             torch.distributed.destroy_process_group()
+
+
+def _model_line(args: Any) -> str:
+    """The model as the report names it, with its precision when ``--amp`` is on."""
+    line = model_description(args.checkpoint, args.preset)
+    return line + (", under bfloat16 autocast (--amp bf16)" if args.amp == "bf16" else "")
 
 
 def _print_headline(ev: Evaluation) -> None:

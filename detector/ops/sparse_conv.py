@@ -455,20 +455,24 @@ def _groups(rb: Rulebook, width: int) -> list[tuple[int, int, list[tuple[int, in
 
 
 def _forward_impl(features: torch.Tensor, weight: torch.Tensor, rb: Rulebook) -> torch.Tensor:
+    """The gather-matmul-scatter. In a 16-bit dtype (autocast) the matmuls run in it and the sum over the kernel
+    offsets in float32 (one rounding at the end, as a dense convolution's kernel accumulates)."""
     cin, cout = weight.shape[1], weight.shape[2]
     center = rb.center
+    low = features.dtype in (torch.bfloat16, torch.float16)
     if center is not None:
         out = torch.mm(features, weight[center])
+        out = out.float() if low else out
     else:
-        out = features.new_zeros((rb.num_out, cout))
+        out = features.new_zeros((rb.num_out, cout), dtype=torch.float32 if low else None)
     for g0, g1, segs in _groups(rb, max(cin, cout)):
         gathered = _buffer(0, g1 - g0, cin, features)
         torch.index_select(features, 0, rb.in_idx[g0:g1], out=gathered)
         partial = _buffer(1, g1 - g0, cout, features)
         for k, s, e in segs:
             torch.mm(gathered[s - g0 : e - g0], weight[k], out=partial[s - g0 : e - g0])
-        out.index_add_(0, rb.out_idx[g0:g1], partial)
-    return out
+        out.index_add_(0, rb.out_idx[g0:g1], partial.float() if low else partial)
+    return out.to(features.dtype) if low else out
 
 
 class _SparseConvFunction(torch.autograd.Function):
@@ -540,7 +544,11 @@ def apply_rulebook(
     w = weight.reshape(k, weight.shape[-2], weight.shape[-1])
     if features.shape[1] != w.shape[1]:
         raise ValueError(f"features have {features.shape[1]} channels, weight expects {w.shape[1]}")
-    if features.dtype != w.dtype:
+    dev = features.device.type
+    if torch.is_autocast_enabled(dev):  # the gather-matmul-scatter runs in the autocast dtype, as nn.Conv3d would
+        dt = torch.get_autocast_dtype(dev)
+        features, w, bias = features.to(dt), w.to(dt), None if bias is None else bias.to(dt)
+    elif features.dtype != w.dtype:
         raise TypeError(f"features are {features.dtype} but weight is {w.dtype}")
     return _SparseConvFunction.apply(features.contiguous(), w.contiguous(), bias, rulebook)
 

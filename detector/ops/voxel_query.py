@@ -117,9 +117,9 @@ def first_hits(
     counts = torch.bincount(rows, minlength=num_rows)
     start = torch.cumsum(counts, 0) - counts
     rank = torch.arange(rows.shape[0], device=device) - start.index_select(0, rows)
-    keep = rank < nsample
+    keep = (rank < nsample).nonzero().squeeze(1)
     idx = torch.zeros(num_rows * nsample, dtype=torch.long, device=device)
-    idx[rows[keep] * nsample + rank[keep]] = values[keep]
+    idx[rows.index_select(0, keep) * nsample + rank.index_select(0, keep)] = values.index_select(0, keep)
     idx = idx.view(num_rows, nsample)
     slot = torch.arange(nsample, device=device)
     idx = torch.where(slot.unsqueeze(0) < counts.unsqueeze(1), idx, idx[:, :1])
@@ -239,7 +239,9 @@ def voxel_query(
         keys = ((vc[:, 0] * pd_ + vc[:, 1] + zr) * ph_ + vc[:, 2] + yr) * pw_ + vc[:, 3] + xr
         volume = _take_volume(batch_size * pd_ * ph_ * pw_, torch.int32 if n < 2**31 else torch.long, device)
         volume[keys] = torch.arange(n, dtype=volume.dtype, device=device)
-        off_lin = (offs[:, 0] * ph_ + offs[:, 1]) * pw_ + offs[:, 2]
+        # int32 window indices where the volume allows: half the memory traffic of the largest tensors of the query
+        lin_dtype = torch.int32 if volume.numel() < 2**31 else torch.long
+        off_lin = ((offs[:, 0] * ph_ + offs[:, 1]) * pw_ + offs[:, 2]).to(lin_dtype)
         sorted_keys = perm = None
     elif method == "sorted":
         keys = ((vc[:, 0] * d_ + vc[:, 1]) * h_ + vc[:, 2]) * w_ + vc[:, 3]
@@ -273,10 +275,11 @@ def voxel_query(
                 inside = (q[:, 1:] >= 0).all(dim=1) & (q[:, 1] < d_) & (q[:, 2] < h_) & (q[:, 3] < w_)
                 base = ((q[:, 0] * pd_ + q[:, 1] + zr) * ph_ + q[:, 2] + yr) * pw_ + q[:, 3] + xr
                 if bool(inside.all()):
-                    found = volume[base[:, None] + off_lin]
+                    found = volume.index_select(0, (base.to(lin_dtype)[:, None] + off_lin).view(-1)).view(mc, num_w)
                 else:
                     found = volume.new_empty(mc, num_w)
-                    found[inside] = volume[base[inside][:, None] + off_lin]
+                    b_in = base[inside].to(lin_dtype)
+                    found[inside] = volume.index_select(0, (b_in[:, None] + off_lin).view(-1)).view(-1, num_w)
                     found[~inside] = checked(q[~inside])
             else:
                 found = checked(q)
@@ -288,8 +291,8 @@ def voxel_query(
             dx = cxyz[:, 0] - qxyz[:, 0]
             dy = cxyz[:, 1] - qxyz[:, 1]
             dz = cxyz[:, 2] - qxyz[:, 2]
-            hit = (dx * dx + dy * dy + dz * dz) <= radius2
-            idx, empty = first_hits(rows[hit], vox[hit], mc, nsample)
+            hit = ((dx * dx + dy * dy + dz * dz) <= radius2).nonzero().squeeze(1)
+            idx, empty = first_hits(rows.index_select(0, hit), vox.index_select(0, hit), mc, nsample)
             idx_parts.append(idx)
             empty_parts.append(empty)
         return NeighborIndex(torch.cat(idx_parts), torch.cat(empty_parts))
