@@ -2,8 +2,8 @@
 
 Usage::
 
-    python -m detector.data.sim --out DIR --frames N --seed S [--split-val 0.2] [--preset kitti|waymo|hdl32]
-                                [--workers K] [--quiet]
+    python -m detector.data.sim --out DIR --frames N --seed S [--split-val 0.2]
+                                [--preset kitti|kitti_measured|waymo|hdl32] [--workers K] [--quiet]
 
 Writes ``DIR/training/{velodyne,label_2,calib,sim_info}/<id>.*``, ``DIR/ImageSets/{train,val}.txt`` and
 ``DIR/sim_config.json`` (formats in :mod:`detector.data.sim.writer`). Frames already complete are skipped, so a run can
@@ -27,7 +27,7 @@ from detector.data.sim.writer import MAX_FRAMES, write_dataset
 
 __all__ = ["main"]
 
-PRESET_NAMES = ("kitti", "waymo", "hdl32")
+PRESET_NAMES = ("kitti", "kitti_measured", "waymo", "hdl32")
 MAX_WORKERS = 256
 
 

@@ -4,13 +4,17 @@
 with gaps and setbacks, tinted per building; their windows come from the return model of
 :mod:`detector.data.sim.raycast`), a wall or fence with gaps and trees behind it, or open terrain with scattered
 trees and bushes; then the street furniture on that side's sidewalk (trees down the middle of a wide sidewalk, street
-lights and sign poles near the curb, bins); and last what closes the view at either end of the street (a row of
-buildings across it, a line of trees, or nothing). Whatever an object could run into records its footprint in the
-:class:`~detector.data.sim.footprints.Occupancy`, so the objects placed afterwards keep clear of it (the trees behind a
-wall and the street ends, beyond the objects' range, do not need to), and nothing is put on the cross street.
+lights and sign poles near the curb, bins) and, with ``SceneConfig.roadside_clutter_per_100m`` > 0, unlabelled
+roadside clutter along it (hedges, low walls and guard rails, bollards, parked bicycles, utility cabinets); and last
+what closes the view at either end of the street (a row of buildings across it, a line of trees, or nothing).
+Whatever an object could run into records its footprint in the :class:`~detector.data.sim.footprints.Occupancy`, so
+the objects placed afterwards keep clear of it (the trees behind a wall and the street ends, beyond the objects'
+range, do not need to), and nothing is put on the cross street.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -20,6 +24,7 @@ from detector.data.sim.layout import StreetLayout, overlaps_cut
 from detector.data.sim.materials import MATERIAL_REFLECTANCE, Material
 from detector.data.sim.meshes import MeshBuilder
 from detector.data.sim.scene import SceneConfig
+from detector.data.sim.templates import parked_bicycle
 
 __all__ = ["static_clutter"]
 
@@ -47,7 +52,90 @@ def static_clutter(
         else:
             _open_side(mb, refl, ground, cfg, y_out, side, raise_m, rng, occ, cut)
         _street_furniture(mb, refl, ground, cfg, y_in, y_out, side, raise_m, rng, occ, cut)
+        if cfg.roadside_clutter_per_100m > 0:  # (no draws otherwise: the nominal scenes stay bit-identical)
+            _roadside_clutter(mb, refl, ground, cfg, y_in, y_out, side, raise_m, rng, occ, cut)
     _street_ends(mb, refl, ground, cfg, rng)
+
+
+def _roadside_clutter(
+    mb: MeshBuilder,
+    refl: list[np.ndarray],
+    ground: Ground,
+    cfg: SceneConfig,
+    y_in: float,
+    y_out: float,
+    side: int,
+    raise_m: float,
+    rng: np.random.Generator,
+    occ: Occupancy,
+    cut: tuple[float, float] | None,
+) -> None:
+    """Unlabelled clutter along one sidewalk (``SceneConfig.roadside_clutter_per_100m`` groups per 100 m).
+
+    Each group is, by chance: a hedge or a row of bushes, a low wall or a guard rail, a row of bollards, a few
+    parked bicycles, or a utility cabinet; at the curb (``y_in``) or at the sidewalk's outer edge (``y_out``).
+    Groups that would touch anything placed are skipped.
+    """
+    gap = 100.0 / cfg.roadside_clutter_per_100m
+    x = -cfg.x_back_m + float(rng.exponential(gap))
+    while x < cfg.x_front_m:
+        kind = int(rng.choice(5, p=[0.3, 0.2, 0.15, 0.2, 0.15]))
+        at_curb = rng.random() < (0.2, 0.5, 0.8, 0.3, 0.3)[kind]
+        length = float(
+            (rng.uniform(2, 12), rng.uniform(3, 20), rng.uniform(3, 12), rng.uniform(0.8, 4), rng.uniform(0.5, 1.2))[
+                kind
+            ]
+        )
+        depth = float((rng.uniform(0.5, 1.2), rng.uniform(0.1, 0.3), 0.2, 1.8, rng.uniform(0.3, 0.6))[kind])
+        inner = y_in + side * 0.35 if at_curb else y_out - side * (depth / 2 + 0.35)
+        yc = inner + side * depth / 2 if at_curb else inner
+        x0, x1 = x, min(x + length, cfg.x_front_m)
+        xc = (x0 + x1) / 2
+        if overlaps_cut(x0, x1, cut, 1.0) or not occ.free(xc, yc, x1 - x0, depth, 0.0, 0.05):
+            x = x1 + float(rng.exponential(gap))
+            continue
+        zg = ground.at(xc, yc) + raise_m
+        t0 = mb.num_triangles
+        if kind == 0:  # hedge or bushes: a chain of jittered foliage blobs
+            h = float(rng.uniform(0.6, 1.8))
+            n = max(1, round((x1 - x0) / 1.2))
+            for k in range(n):
+                cx = x0 + (k + 0.5) * (x1 - x0) / n
+                jit = 1.0 + rng.uniform(-0.2, 0.2, 3 * 6 + 2)
+                radii = ((x1 - x0) / n * 0.65, depth / 2, h / 2 * float(rng.uniform(0.8, 1.1)))
+                mb.ellipsoid((cx, yc, zg + radii[2] * 0.9), radii, n_lat=4, n_lon=6, mat=Material.FOLIAGE, jitter=jit)
+            _tag(mb, refl, t0, float(rng.uniform(0.25, 0.45)))
+        elif kind == 1:  # low wall (concrete) or guard rail (metal, on posts)
+            h = float(rng.uniform(0.4, 1.1))
+            y0, y1 = yc - depth / 2, yc + depth / 2
+            if rng.random() < 0.5:
+                mb.box((x0, y0, zg - 0.1), (x1, y1, zg + h), Material.WALL)
+                _tag(mb, refl, t0, float(rng.uniform(0.2, 0.45)))
+            else:
+                mb.box((x0, yc - 0.02, zg + h - 0.35), (x1, yc + 0.02, zg + h), Material.METAL)
+                for px in np.arange(x0 + 0.1, x1, 2.0):
+                    mb.box((px - 0.05, yc - 0.05, zg - 0.05), (px + 0.05, yc + 0.05, zg + h - 0.1), Material.METAL)
+                _tag(mb, refl, t0, MATERIAL_REFLECTANCE[Material.METAL])
+        elif kind == 2:  # bollards
+            h, r, step = float(rng.uniform(0.7, 1.1)), float(rng.uniform(0.05, 0.1)), float(rng.uniform(1.2, 2.0))
+            for px in np.arange(x0, x1, step):
+                mb.cylinder((px, yc, zg - 0.05), (px, yc, zg + h), r, segments=8, mat=Material.METAL)
+            _tag(mb, refl, t0, MATERIAL_REFLECTANCE[Material.METAL])
+        elif kind == 3:  # parked bicycles, side by side across the sidewalk's edge
+            bike = parked_bicycle()
+            heading = float(rng.uniform(-0.3, 0.3)) + math.pi / 2
+            c, s_ = math.cos(heading), math.sin(heading)
+            for px in np.arange(x0 + 0.3, x1, float(rng.uniform(0.6, 0.9))):
+                v = bike.vertices
+                world = np.stack([c * v[:, 0] - s_ * v[:, 1] + px, s_ * v[:, 0] + c * v[:, 1] + yc, v[:, 2] + zg], 1)
+                mb.add(world, bike.triangles, bike.materials)
+            _tag(mb, refl, t0, MATERIAL_REFLECTANCE[Material.BIKE])
+        else:  # utility cabinet
+            h = float(rng.uniform(0.8, 1.5))
+            mb.box((x0, yc - depth / 2, zg - 0.02), (x1, yc + depth / 2, zg + h), Material.METAL)
+            _tag(mb, refl, t0, float(rng.uniform(0.15, 0.5)))
+        occ.add(xc, yc, x1 - x0, depth, 0.0)
+        x = x1 + float(rng.exponential(gap))
 
 
 def _street_furniture(

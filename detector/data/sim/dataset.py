@@ -67,7 +67,7 @@ from detector.data.kitti import labels_to_lidar
 from detector.data.labels import KittiObject
 from detector.data.sim.raycast import RayCaster, Scan, window_bounds, window_rays
 from detector.data.sim.scene import Scene, SceneConfig, SceneObject
-from detector.data.sim.sensor import SensorConfig, hdl32e, hdl64e, waymo_top
+from detector.data.sim.sensor import SensorConfig, hdl32e, hdl64e, hdl64e_kitti, waymo_top
 from detector.data.sim.street import generate_scene
 
 __all__ = [
@@ -92,7 +92,7 @@ class SimConfig:
     """A dataset preset: the sensor, the scene generator and the labelling rules."""
 
     name: str
-    """Preset name (``kitti``, ``waymo``, ``hdl32``), written to the side files."""
+    """Preset name (``kitti``, ``kitti_measured``, ``waymo``, ``hdl32``), written to the side files."""
     sensor: SensorConfig
     """The LiDAR."""
     scene: SceneConfig = field(default_factory=SceneConfig)
@@ -128,6 +128,13 @@ def _kitti() -> SimConfig:
     return SimConfig(name="kitti", sensor=hdl64e(), min_returns=5)
 
 
+def _kitti_measured() -> SimConfig:
+    # the real scans' ground rises 0.56 deg ahead on average (0.25-0.79), the nominal scenes' 0.06 deg
+    # and hold more unlabelled roadside clutter near the road (benchmarks/sim_vs_real.py)
+    scene = SceneConfig(slope_bias=(round(math.tan(math.radians(0.5)), 5), 0.0), roadside_clutter_per_100m=20.0)
+    return SimConfig(name="kitti_measured", sensor=hdl64e_kitti(), scene=scene, min_returns=5)
+
+
 def _waymo() -> SimConfig:
     scene = SceneConfig(x_front_m=90.0, x_back_m=90.0, object_x_front_m=80.0, object_x_back_m=80.0)
     return SimConfig(name="waymo", sensor=waymo_top(), scene=scene, label_fov="all")
@@ -137,9 +144,15 @@ def _hdl32() -> SimConfig:
     return SimConfig(name="hdl32", sensor=hdl32e(), min_returns=5)
 
 
-PRESETS: dict[str, Callable[[], SimConfig]] = {"kitti": _kitti, "waymo": _waymo, "hdl32": _hdl32}
-"""Dataset presets by name: ``kitti`` (HDL-64E, camera-FOV labels), ``waymo`` (Waymo-like top LiDAR, labels all
-around, scenes extending 90 m both ways), ``hdl32`` (a 32-beam HDL-32E with KITTI labelling)."""
+PRESETS: dict[str, Callable[[], SimConfig]] = {
+    "kitti": _kitti,
+    "kitti_measured": _kitti_measured,
+    "waymo": _waymo,
+    "hdl32": _hdl32,
+}
+"""Dataset presets by name: ``kitti`` (HDL-64E, camera-FOV labels), ``kitti_measured`` (``kitti`` with the HDL-64E
+as the real KITTI scans show it, :func:`~detector.data.sim.sensor.hdl64e_kitti`), ``waymo`` (Waymo-like top LiDAR,
+labels all around, scenes extending 90 m both ways), ``hdl32`` (a 32-beam HDL-32E with KITTI labelling)."""
 
 
 def dataset_preset(name: str) -> SimConfig:

@@ -78,6 +78,7 @@ def make_ground(cfg: SceneConfig, z0: float, rng: np.random.Generator) -> Ground
     """Draw sloped, undulating, rough ground with height ``z0`` at the sensor's foot (module docstring)."""
     sx, sy = rng.uniform(-cfg.max_slope, cfg.max_slope, 2)
     sy *= 0.5
+    sx, sy = sx + cfg.slope_bias[0], sy + cfg.slope_bias[1]
     waves = _waves(rng, 3, (25.0, 90.0), cfg.undulation_m / 3)  # undulation
     waves += _waves(rng, 4, (1.3, 5.0), cfg.roughness_m / 4)  # roughness
     return Ground(z0, float(sx), float(sy), np.array(waves))

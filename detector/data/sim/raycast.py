@@ -21,7 +21,7 @@ import numpy as np
 from detector.data.sim.layout import unbend
 from detector.data.sim.materials import MATERIAL_DROPOUT, MATERIAL_REFLECTANCE, Material
 from detector.data.sim.scene import RaySceneArrays, Scene, assemble
-from detector.data.sim.sensor import SensorConfig, ray_directions, simulate_returns
+from detector.data.sim.sensor import SensorConfig, blocked_rays, ray_directions, simulate_returns
 
 __all__ = ["MISS", "RayCaster", "Scan", "window_bounds", "window_rays"]
 
@@ -153,6 +153,9 @@ class RayCaster:
         t1 = time.perf_counter()
         # Work on every ray (misses get t = 0 and are dropped at the end): cheaper than gathering the hits first.
         hit = np.isfinite(t_hit)
+        blocked = blocked_rays(sensor)
+        if blocked is not None:
+            hit &= ~blocked  # the vehicle's own body (SensorConfig.ego_occluder) stops these rays
         tri = np.where(hit, prim, 0).astype(np.int64)
         owner_all = np.where(hit, self.arrays.owner[tri], MISS).astype(np.int32)
         t = np.where(hit, t_hit, 0.0).astype(np.float32)

@@ -51,6 +51,9 @@ class SceneConfig:
     """Range of lane widths."""
     max_slope: float = 0.012
     """Largest ground slope along and across the street (rise over run)."""
+    slope_bias: tuple[float, float] = (0.0, 0.0)
+    """Added to the drawn slope along x and across y: a sensor mounted with a pitch and roll sees the ground tilted by
+    them (KITTI's rises 0.25-0.79 deg ahead in the real scans)."""
     undulation_m: float = 0.08
     """Amplitude of the low-frequency ground undulation."""
     roughness_m: float = 0.012
@@ -71,6 +74,11 @@ class SceneConfig:
     """Probability of a group of pedestrians crossing the street."""
     cyclists: tuple[int, int] = (0, 4)
     """Range of the number of cyclists on the road."""
+    roadside_clutter_per_100m: float = 0.0
+    """Mean number of roadside clutter groups per 100 m of each sidewalk (hedges and bushes, low walls and guard
+    rails, bollard rows, parked bicycles, utility cabinets), at the curb or the sidewalk's outer edge, all unlabelled;
+    0: none (the nominal scenes). Real KITTI scans hold 4-7 times more unlabelled points 0.3-4 m above the ground
+    within 20 m in the camera's view than the nominal scenes (``benchmarks/sim_vs_real.py``)."""
     building_prob: float = 0.6
     """Probability that a side of the street is lined with buildings (else wall/fence or open terrain)."""
     curve_prob: float = 0.5

@@ -39,8 +39,10 @@ import numpy as np
 __all__ = [
     "SENSOR_PRESETS",
     "SensorConfig",
+    "blocked_rays",
     "hdl32e",
     "hdl64e",
+    "hdl64e_kitti",
     "ray_directions",
     "ring_and_column",
     "sensor_preset",
@@ -84,6 +86,15 @@ class SensorConfig:
     """Share of returns reported with intensity 0 (real KITTI scans hold about 8 % exact zeros)."""
     ring_gain_std: float = 0.15
     """Spread (log-normal std) of the fixed per-laser intensity gains (lasers are calibrated individually)."""
+    intensity_fade_margin: float = 0.0
+    """With ``intensity_fade_width > 0``: the detection margin ``ln(P / P50)`` below which the intensity reads 0."""
+    intensity_fade_width: float = 0.0
+    """``> 0``: the intensity is multiplied by ``clip((ln(P / P50) - intensity_fade_margin) / intensity_fade_width,
+    0, 1)``, so weak returns (far, dark or grazing) read dim and then 0, as in real KITTI scans, where most points
+    beyond 50 m and most of the ground beyond 30 m read 0 (``benchmarks/sim_vs_real.py``); 0 turns the fade off."""
+    ego_occluder: tuple[tuple[float, float, float, float, float, float], ...] = ()
+    """Boxes ``(x_min, x_max, y_min, y_max, z_min, z_max)`` (LiDAR frame) of the vehicle's own body that block the
+    sensor's rays (KITTI: windscreen and hood hide the lowest beams ahead); rays that cross one return nothing."""
 
     def __post_init__(self) -> None:
         if len(self.elevation_deg) < 1:
@@ -98,6 +109,11 @@ class SensorConfig:
             raise ValueError("dropout_prob must be in [0, 1)")
         if self.mount_height_m <= 0:
             raise ValueError("mount_height_m must be positive")
+        if self.intensity_fade_width < 0:
+            raise ValueError("intensity_fade_width must be >= 0 (0: no fade)")
+        for b in self.ego_occluder:
+            if len(b) != 6 or not (b[0] < b[1] and b[2] < b[3] and b[4] < b[5]):
+                raise ValueError(f"ego_occluder boxes are (x_min, x_max, y_min, y_max, z_min, z_max), min < max: {b}")
 
     @property
     def num_rings(self) -> int:
@@ -138,6 +154,39 @@ def hdl64e() -> SensorConfig:
     return SensorConfig(name="hdl64e", elevation_deg=_hdl64e_elevations())
 
 
+INTENSITY_FADE = (1.75, 1.0)
+"""``(intensity_fade_margin, intensity_fade_width)`` of :func:`hdl64e_kitti`, fitted to the real scans' intensity and
+share of zeros by range, on the ground and off it (``benchmarks/sim_vs_real.py``)."""
+HOOD_BOXES = ((0.3, 2.61, -0.72, 0.72, -1.73, -1.0),)
+"""The KITTI car's windscreen and hood as seen from its LiDAR: ``ego_occluder`` of :func:`hdl64e_kitti` (fitted)."""
+
+
+def hdl64e_kitti() -> SensorConfig:
+    """The HDL-64E as KITTI's scans show it (measured on the real scans with ``benchmarks/sim_vs_real.py``).
+
+    Against :func:`hdl64e`: 0.18 deg azimuth steps (the real median is 0.179-0.180); returns to 80 m (the real scans
+    end at 78.5-80.0 m); 1 % isolated dropout (real single-firing gaps: 0.2-1.4 % of the firings within 25 m in front,
+    against 4 % with 3 %); the intensity fade (``intensity_fade_margin`` / ``intensity_fade_width``) fitted to the
+    real mean intensity and share of zeros by range (real: 54 % zeros off the ground at 40-50 m, 79 % at 50-70 m; the
+    nominal sensor: 7 %); and the hood ahead (``ego_occluder``, fitted), which the seven lowest lasers do not see past:
+    nothing within +-10 deg (laser 57) to +-20 deg (laser 63) of straight ahead.
+
+    The nominal elevations stay: beyond 30 m the real lasers lie 0.1-0.3 deg above them; nearer, their apparent
+    elevation (seen from the LiDAR origin) rises by up to 1.2 deg at 10 m, as the lasers sit some 0.27 m above the
+    origin of KITTI's LiDAR frame, which rays cast from one origin do not model.
+    """
+    return replace(
+        hdl64e(),
+        name="hdl64e_kitti",
+        azimuth_step_deg=0.18,
+        max_range_m=80.0,
+        dropout_prob=0.01,
+        intensity_fade_margin=INTENSITY_FADE[0],
+        intensity_fade_width=INTENSITY_FADE[1],
+        ego_occluder=HOOD_BOXES,
+    )
+
+
 def hdl32e() -> SensorConfig:
     """A Velodyne HDL-32E (nuScenes' LiDAR): 32 beams +10.67..-30.67 deg, 0.16 deg azimuth, 1.84 m high, 100 m range."""
     elev = tuple(round(10.67 - i * 4.0 / 3.0, 4) for i in range(32))
@@ -165,7 +214,7 @@ def waymo_top() -> SensorConfig:
     )
 
 
-SENSOR_PRESETS = {"hdl64e": hdl64e, "hdl32e": hdl32e, "waymo_top": waymo_top}
+SENSOR_PRESETS = {"hdl64e": hdl64e, "hdl64e_kitti": hdl64e_kitti, "hdl32e": hdl32e, "waymo_top": waymo_top}
 """Sensor presets by name."""
 
 
@@ -207,6 +256,30 @@ def ring_and_column(ray_index: np.ndarray, sensor: SensorConfig) -> tuple[np.nda
     """Ring and azimuth column of ray indices into :func:`ray_directions`."""
     ray_index = np.asarray(ray_index)
     return ray_index // sensor.num_columns, ray_index % sensor.num_columns
+
+
+def blocked_rays(sensor: SensorConfig) -> np.ndarray | None:
+    """(num_rays,) bool: rays of :func:`ray_directions` that cross a box of ``sensor.ego_occluder`` (None if none)."""
+    if not sensor.ego_occluder:
+        return None
+    return _blocked_cached(tuple(sensor.elevation_deg), sensor.num_columns, tuple(map(tuple, sensor.ego_occluder)))
+
+
+@functools.lru_cache(maxsize=8)
+def _blocked_cached(
+    elevation_deg: tuple[float, ...], num_columns: int, boxes: tuple[tuple[float, ...], ...]
+) -> np.ndarray:
+    d = _directions_cached(elevation_deg, num_columns).astype(np.float64)
+    out = np.zeros(d.shape[0], bool)
+    for box in boxes:  # slab test from the origin (0/0, on an axis inside a slab, is ignored by nanmax/nanmin)
+        lo, hi = np.array(box[0::2]), np.array(box[1::2])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t1, t2 = lo[None] / d, hi[None] / d
+        t_near = np.nanmax(np.minimum(t1, t2), axis=1)
+        t_far = np.nanmin(np.maximum(t1, t2), axis=1)
+        out |= (t_far >= np.maximum(t_near, 0.0)) & np.isfinite(t_far)
+    out.setflags(write=False)
+    return out
 
 
 @functools.lru_cache(maxsize=8)
@@ -262,6 +335,10 @@ def simulate_returns(
     inten = rho * (floor + (1 - floor) * g) * np.exp(noise[1] * np.float32(sensor.intensity_noise_std))
     if ring is not None and sensor.ring_gain_std > 0:
         inten = inten * _ring_gains(sensor.num_rings, sensor.ring_gain_std)[ring]
+    if sensor.intensity_fade_width > 0:
+        margin = -np.log(np.maximum(ratio, np.float32(1e-30)))
+        fade = (margin - np.float32(sensor.intensity_fade_margin)) / np.float32(sensor.intensity_fade_width)
+        inten = inten * np.clip(fade, 0.0, 1.0)
     inten = np.round(np.clip(inten, 0.0, 1.0) * 100) / 100
     inten[u[1] < sensor.zero_intensity_prob] = 0.0
     return keep, measured, inten.astype(np.float32)

@@ -30,7 +30,7 @@ import numpy as np
 from detector.data.sim.materials import Material
 from detector.data.sim.meshes import MeshBuilder, TriMesh
 
-__all__ = ["OBJECT_TEMPLATES", "instance", "object_template", "template_count"]
+__all__ = ["OBJECT_TEMPLATES", "instance", "object_template", "parked_bicycle", "template_count"]
 
 
 def _normalised(mesh: TriMesh) -> TriMesh:
@@ -215,8 +215,8 @@ def _pedestrian(pose: str, phase: float) -> TriMesh:
     return mb.build()
 
 
-def _cyclist(phase: float) -> TriMesh:
-    mb = MeshBuilder()
+def _bicycle(mb: MeshBuilder) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A bicycle along +x, wheels on z = 0 (tyres, frame tubes, fork, handlebar, saddle): (crank, seat, head tube)."""
     B = Material.BIKE
     wr, wb = 0.34, 1.05
     rear, front = np.array([-wb / 2, 0, wr]), np.array([wb / 2, 0, wr])
@@ -238,6 +238,23 @@ def _cyclist(phase: float) -> TriMesh:
     mb.cylinder((head[0], -0.27, head[2] + 0.1), (head[0], 0.27, head[2] + 0.1), 0.015, segments=5, mat=B)
     mb.cylinder(tuple(head), (head[0], 0, head[2] + 0.1), 0.015, segments=5, mat=B)
     mb.box((seat[0] - 0.12, -0.07, seat[2]), (seat[0] + 0.1, 0.07, seat[2] + 0.04), B)
+    return crank, seat, head
+
+
+@functools.lru_cache(maxsize=1)
+def parked_bicycle() -> TriMesh:
+    """A bicycle without its rider, in metres (1.75 m long along +x, 1.0 m tall, wheels on z = 0): static clutter.
+
+    KITTI labels a cyclist only with the rider on; parked bicycles are background.
+    """
+    mb = MeshBuilder()
+    _bicycle(mb)
+    return mb.build()
+
+
+def _cyclist(phase: float) -> TriMesh:
+    mb = MeshBuilder()
+    crank, seat, head = _bicycle(mb)
     # Rider: hips on the saddle, torso leaning to the bars, feet on the pedals.
     hip = seat + np.array([0.0, 0, 0.1])
     shoulder = np.array([0.22, 0, 1.45])

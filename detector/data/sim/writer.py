@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from detector.config import ConfigError
 from detector.data.calibration import write_calib
 from detector.data.files import atomic_write
 from detector.data.labels import write_label
@@ -176,13 +177,24 @@ def check_config(
             continue
         if not _same(key, old[key], given[key]):
             raise _refuse(root, what, flag, old[key], given[key], "sim_config.json")
-    if old.get("format") != CONFIG_FORMAT or old.get("config") != config.to_dict():
+    if old.get("format") != CONFIG_FORMAT or not _same_settings(old.get("config"), config):
         raise ValueError(
             f"{root} holds a dataset generated with other settings of preset {old.get('preset')!r} (another sensor "
             "or scene in sim_config.json, e.g. from another version); use a fresh --out to generate a new one"
         )
     if num_frames is not None and val_fraction is not None and ("frames" not in old or "split_val" not in old):
         _check_legacy_splits(root, num_frames, seed, val_fraction)
+
+
+def _same_settings(stored: object, config: SimConfig) -> bool:
+    """Whether the stored ``config`` of a sim_config.json describes ``config`` (settings added since it was written
+    take their defaults, which leave the frames as they were)."""
+    if not isinstance(stored, dict):
+        return False
+    try:
+        return SimConfig.from_dict(stored) == config
+    except (ConfigError, TypeError, ValueError):
+        return False
 
 
 def _generate_one(args: tuple[str, SimConfig, int, int]) -> str:
