@@ -654,3 +654,58 @@ def test_swa_cli(tiny_data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[
         err = capsys.readouterr().err.strip()
         assert msg in err and len(err.splitlines()) == 1, err
     assert not (tmp_path / "x.safetensors").exists()
+
+
+def test_init_from_starts_the_run_from_the_checkpoint_weights(tiny_data: Path, tmp_path: Path) -> None:
+    cfg = tiny_config()
+    train(cfg, tiny_data, tmp_path / "a", _tc(2), progress=False)
+    src = tmp_path / "a" / "model.safetensors"
+    a = load_checkpoint(src)
+    # one step at a vanishing learning rate: the parameters stay the checkpoint's, a fresh run's do not
+    tc = _tc(1, lr=1e-12, weight_decay=0.0)
+    b = train(cfg, tiny_data, tmp_path / "b", tc, progress=False, init_from=src)
+    fresh = train(cfg, tiny_data, tmp_path / "c", tc, progress=False)
+    pa, pb, pf = (dict(m.named_parameters()) for m in (a, b, fresh))
+    for k in pa:
+        torch.testing.assert_close(pb[k], pa[k], atol=1e-6, rtol=0)
+    assert any(not torch.allclose(pf[k], pa[k], atol=1e-3) for k in pa)
+    record = json.loads((tmp_path / "b" / "init_from.json").read_text())
+    import hashlib
+
+    assert record["init_from"] == str(src) and record["sha256"] == hashlib.sha256(src.read_bytes()).hexdigest()
+    assert not (tmp_path / "c" / "init_from.json").exists()
+
+
+def test_init_from_bad_inputs_exit_2(tiny_data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    ckpt = tmp_path / "tiny.safetensors"
+    save_checkpoint(PopRcnn(tiny_config()), ckpt)
+    base = ["--data", str(tiny_data), "--out", str(tmp_path / "r"), "--no-gt-sampling", "--iters", "1"]
+    for argv, msg in (
+        ([*base, "--init-from", str(tmp_path / "missing.safetensors")], "no such checkpoint file"),
+        ([*base, "--preset", "voxel_rcnn_lite", "--init-from", str(ckpt)], "does not fit --preset voxel_rcnn_lite"),
+        ([*base, "--init-from", str(ckpt), "--resume"], "--resume continues a run from its own"),
+    ):
+        assert train_main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and msg in err[0], (argv, err)
+    assert not (tmp_path / "r").exists()
+
+
+OPENPCDET_VOXEL_RCNN = Path(__file__).resolve().parents[2] / "shared" / "interop" / "openpcdet" / "voxel_rcnn_car"
+
+
+@pytest.mark.skipif(not OPENPCDET_VOXEL_RCNN.is_dir(), reason="OpenPCDet reference checkpoints not in ../shared")
+def test_fine_tuning_an_openpcdet_checkpoint(tiny_data: Path, tmp_path: Path) -> None:
+    from detector.checkpoint import load_model
+
+    pth, yml = OPENPCDET_VOXEL_RCNN / "checkpoint_epoch_80.pth", OPENPCDET_VOXEL_RCNN / "voxel_rcnn_car.yaml"
+    out = tmp_path / "ft"
+    argv = ["--data", str(tiny_data), "--out", str(out), "--preset", "voxel_rcnn_car", "--no-augment", "--iters", "1"]
+    argv += ["--batch-size", "1", "--lr", "1e-12", "--weight-decay", "0", "--init-from", str(pth)]
+    assert train_main([*argv[:-2], "--openpcdet-cfg", str(yml)]) == 2  # --openpcdet-cfg without an OpenPCDet source
+    assert train_main([*argv, "--openpcdet-cfg", str(yml)]) == 0
+    src = dict(load_model(pth, openpcdet_cfg=yml).named_parameters())
+    got = dict(load_checkpoint(out / "model.safetensors").named_parameters())
+    for k, v in src.items():
+        torch.testing.assert_close(got[k], v, atol=1e-6, rtol=0)
+    assert json.loads((out / "init_from.json").read_text())["source_config"] == "openpcdet:voxel_rcnn_car"

@@ -16,7 +16,14 @@ continues from ``state.pt`` — refusing options that differ from ``train_config
 or validate — and reproduces the uninterrupted run exactly for a fixed seed: a sample's augmentation is seeded by
 (seed, epoch, index), the epoch order by (seed, epoch), and the RNGs of dropout and RoI sampling are restored.
 
-The data, the GT database and (with ``--resume``) the resume point are read before the run folder is touched; a run
+``--init-from CHECKPOINT`` starts the run from trained weights instead of random ones (fine-tuning, OpenPCDet's
+``--pretrained_model``): one of ours (``.safetensors``) or an OpenPCDet checkpoint (``.pth``, its model ``.yaml`` beside
+it); the network of ``--preset`` (with ``--set``) must have the same tensors, or it is a one-line error naming the
+first that differs. The run trains with its own config (score thresholds, NMS, ... may differ from the checkpoint's)
+and records the source and the SHA-256 of its weights in ``init_from.json``.
+
+The data, the GT database, the ``--init-from`` weights and (with ``--resume``) the resume point are read before the
+run folder is touched; a run
 that stops (an error, Ctrl-C, SIGTERM) before its first resume point removes what it wrote (and the run folder, if it
 created it), so the folder holds either a resumable run or nothing of this one. A ``state.pt`` that cannot be read
 is a one-line error naming it.
@@ -30,6 +37,7 @@ this one (:func:`build_parser`, :func:`main`), which refuses ``--val-every`` > 0
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import math
 import os
@@ -43,7 +51,7 @@ import torch
 from torch import nn
 from torch.utils.data import DataLoader, DistributedSampler
 
-from detector.checkpoint import load_checkpoint, save_checkpoint
+from detector.checkpoint import OPENPCDET_SUFFIXES, check_state_dict, load_checkpoint, load_model, save_checkpoint
 from detector.cli import (
     ArgumentParser,
     UsageError,
@@ -205,8 +213,15 @@ def train(
     stop_after: int | None = None,
     progress: bool = True,
     validate: Validation | None = None,
+    init_from: str | os.PathLike[str] | None = None,
+    init_openpcdet_cfg: str | os.PathLike[str] | None = None,
+    init_cfg_root: str | os.PathLike[str] | None = None,
 ) -> PopRcnn:
     """Train ``cfg`` on ``data``'s train split into the run folder ``out`` (see the module docstring).
+
+    ``init_from``: a checkpoint whose weights the run starts from (fine-tuning; not with ``resume``); for an OpenPCDet
+    ``.pth``, ``init_openpcdet_cfg`` is its model yaml (default: the ``.yaml`` of the same stem beside it) and
+    ``init_cfg_root`` OpenPCDet's ``tools/`` folder for its ``_BASE_CONFIG_`` (:func:`detector.checkpoint.load_model`).
 
     ``stop_after`` ends the process's work after that many iterations of this call (to test interruption); the run
     folder then resumes from there. ``validate`` is called every ``tc.val_every`` epochs on rank 0 and its metrics
@@ -236,6 +251,11 @@ def train(
 
     torch.manual_seed(tc.seed + 1000 * dist.rank)
     model = PopRcnn(cfg).to(dist.device)
+    init_record = None
+    if init_from is not None:
+        if resume:
+            raise UsageError("--init-from starts a run from other weights; --resume continues a run from its own")
+        init_record = _init_weights(model, Path(init_from), init_openpcdet_cfg, init_cfg_root)
     gen = torch.Generator().manual_seed(tc.seed * 7919 + dist.rank)
     opt, sched = _optimizer(model, tc, total)
     start = 0
@@ -258,6 +278,9 @@ def train(
                 f.write(cfg.to_json() + "\n")
             with atomic_write(out / "train_config.json", "w") as f:
                 json.dump(asdict(tc), f, indent=2)
+            if init_record is not None:
+                with atomic_write(out / "init_from.json", "w") as f:
+                    json.dump(init_record, f, indent=2)
         net: nn.Module = model
         if dist.world > 1:
             net = nn.parallel.DistributedDataParallel(
@@ -366,6 +389,26 @@ class _RunFolder:
                 shutil.rmtree(p, ignore_errors=True)
             else:
                 p.unlink(missing_ok=True)
+
+
+def _init_weights(
+    model: PopRcnn,
+    path: Path,
+    openpcdet_cfg: str | os.PathLike[str] | None = None,
+    cfg_root: str | os.PathLike[str] | None = None,
+) -> dict[str, str]:
+    """Load the weights of checkpoint ``path`` into ``model`` (same tensors required); returns the provenance record."""
+    if not path.is_file():
+        raise UsageError(f"--init-from {path}: no such checkpoint file")
+    if (openpcdet_cfg is not None or cfg_root is not None) and not path.name.lower().endswith(OPENPCDET_SUFFIXES):
+        raise UsageError("--openpcdet-cfg/--cfg-root are for an OpenPCDet --init-from checkpoint (.pth)")
+    src = load_model(path, openpcdet_cfg=openpcdet_cfg, cfg_root=cfg_root)
+    have = src.state_dict()
+    check_state_dict(model.state_dict(), have, f"--init-from {path} does not fit --preset {model.cfg.name}")
+    model.load_state_dict(have, strict=True)
+    weights = path if path.suffix != ".json" else path.with_suffix(".safetensors")
+    digest = hashlib.sha256(weights.read_bytes()).hexdigest() if weights.is_file() else ""
+    return {"init_from": str(path), "sha256": digest, "source_config": src.cfg.name}
 
 
 def _load_state(path: Path) -> dict:
@@ -498,6 +541,13 @@ def build_parser(prog: str = PROG) -> ArgumentParser:
     g.add_argument("--iters", type=int, help="total iterations (instead of epochs)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last resume point")
     p.add_argument(
+        "--init-from",
+        metavar="CHECKPOINT",
+        help="start from these weights (ours .safetensors, or an OpenPCDet .pth): fine-tuning",
+    )
+    p.add_argument("--openpcdet-cfg", metavar="MODEL.yaml", help="model yaml of an OpenPCDet --init-from checkpoint")
+    p.add_argument("--cfg-root", metavar="DIR", help="OpenPCDet tools/ folder, for the yaml's _BASE_CONFIG_")
+    p.add_argument(
         "--batch-size", type=int, default=d.batch_size, help=f"frames per iteration (default {d.batch_size})"
     )
     p.add_argument("--lr", type=float, default=d.lr, help=f"peak learning rate (default {d.lr})")
@@ -559,6 +609,8 @@ def main(
             raise UsageError(f"--lr must be a positive number, got {args.lr}")
         if not (math.isfinite(args.weight_decay) and args.weight_decay >= 0):
             raise UsageError(f"--weight-decay must be >= 0, got {args.weight_decay}")
+        if (args.openpcdet_cfg or args.cfg_root) and not args.init_from:
+            raise UsageError("--openpcdet-cfg/--cfg-root are for an OpenPCDet --init-from checkpoint (.pth)")
         if not Path(args.data).is_dir():
             raise UsageError(f"--data {args.data}: the data folder does not exist (not a KITTI dataset folder)")
         check_output_folder(args.out)
@@ -591,6 +643,9 @@ def main(
                 device=args.device,
                 gt_database=args.gt_database,
                 validate=validate,
+                init_from=args.init_from,
+                init_openpcdet_cfg=args.openpcdet_cfg,
+                init_cfg_root=args.cfg_root,
             )
         except KeyboardInterrupt as e:
             if (Path(args.out) / "state.pt").is_file():  # a resume point was written: the run folder is kept
