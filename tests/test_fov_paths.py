@@ -21,7 +21,7 @@ import torch
 import yaml
 from conftest import tiny_config
 
-from detector.checkpoint import load_checkpoint, load_model, read_checkpoint_config, save_checkpoint
+from detector.checkpoint import CheckpointError, load_checkpoint, load_model, read_checkpoint_config, save_checkpoint
 from detector.config import PRESETS, DataConfig, DetectorConfig, preset
 from detector.data.fov import fov_mask, image_size_of, labelled_all_around
 from detector.data.io import DataError
@@ -259,6 +259,22 @@ def test_demo_model_note_only_for_the_demo_weights(tmp_path: Path, model: PopRcn
     assert demo_model_note(str(ours)) is None
     assert demo_model_note(None, "pop_rcnn_v_lite") is None  # untrained preset: its own warning, not this note
     assert demo_model_note("model.pth") is None
+    assert "demo model voxel_rcnn_lite" in demo_model_note("voxel_rcnn_lite")  # a demo model by its name
+
+
+def test_a_demo_model_is_opened_by_its_name(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    if not DEMO_MODELS["voxel_rcnn_lite"].is_file():
+        pytest.skip("no shipped demo model")
+    by_name, warning = resolve_model("voxel_rcnn_lite", None, "cpu")
+    by_path = load_checkpoint(DEMO_MODELS["voxel_rcnn_lite"])
+    assert warning is None and by_name.cfg == by_path.cfg
+    assert all(
+        torch.equal(a, b) for a, b in zip(by_name.state_dict().values(), by_path.state_dict().values(), strict=True)
+    )
+    monkeypatch.chdir(tmp_path)  # a file of that name here wins over the demo model
+    (tmp_path / "voxel_rcnn_lite").write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError):
+        resolve_model("voxel_rcnn_lite", None, "cpu")
 
 
 def test_inspect_prints_the_demo_note(tmp_path: Path, root: Path, model: PopRcnn, capsys) -> None:

@@ -62,6 +62,7 @@ __all__ = [
     "Session",
     "add_model_arguments",
     "checked_frames",
+    "demo_checkpoint",
     "demo_model_note",
     "detect_frame",
     "detect_points",
@@ -190,6 +191,7 @@ def resolve_model(
         UsageError: flags that do not fit together.
         ConfigError: an unknown preset; an override that names no field or changes the shape of loaded weights.
     """
+    checkpoint = demo_checkpoint(checkpoint)
     if (openpcdet_cfg or cfg_root) and not checkpoint:
         raise UsageError("--openpcdet-cfg/--cfg-root need an OpenPCDet --checkpoint (.pth)")
     if preset_name and not checkpoint:
@@ -204,9 +206,18 @@ def resolve_model(
     return with_overrides(_trained_model(checkpoint, preset_name, device, openpcdet_cfg, cfg_root), overrides), None
 
 
+def demo_checkpoint(checkpoint: str | None) -> str | None:
+    """``checkpoint``, or the file of the demo model it names (``pop_rcnn_v_lite``, ``voxel_rcnn_lite``) when no file of
+    that name exists here."""
+    if checkpoint in DEMO_MODELS and not Path(checkpoint).exists():
+        return str(DEMO_MODELS[checkpoint])
+    return checkpoint
+
+
 def demo_model_note(checkpoint: str | None, preset_name: str | None = None) -> str | None:
     """The note for a demo model (trained on simulated LiDAR only) when :func:`resolve_model` of these arguments
     loads the weights of one of :data:`DEMO_MODELS` (by default, or named by ``checkpoint``); None otherwise."""
+    checkpoint = demo_checkpoint(checkpoint)
     if checkpoint is None:
         if preset_name or not DEMO_CHECKPOINT.is_file():
             return None  # untrained weights: resolve_model's warning says so
@@ -292,7 +303,8 @@ def add_model_arguments(p: argparse.ArgumentParser, group: argparse._ActionsCont
     g = p if group is None else group
     g.add_argument(
         "--checkpoint",
-        help="a .safetensors checkpoint, or an OpenPCDet .pth with --openpcdet-cfg (default: the demo model)",
+        help=f"a .safetensors checkpoint, a demo model ({', '.join(DEMO_MODELS)}), or an OpenPCDet .pth with "
+        "--openpcdet-cfg (default: the demo model)",
     )
     with_checkpoint = "" if group is not None else ", or with --checkpoint the architecture to load into"
     g.add_argument("--preset", help=f"a detector preset: untrained weights{with_checkpoint}")
