@@ -156,6 +156,10 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
         data = args.data
+        split = None if data is None else data / "ImageSets" / "train.txt"
+        if split is not None and not (split.is_file() and split.read_text().split()):
+            print(f"bench_train: error: {data}: no frames in its train split ({split})", file=sys.stderr)
+            raise SystemExit(2)
         if data is None:
             data = tmp / "sim"
             _simulate(data)
