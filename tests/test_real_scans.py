@@ -37,3 +37,25 @@ def test_report_on_the_real_scans(shared_data: Path, tmp_path: Path) -> None:
     assert "| Car recall 3D 0.7 (%) |" in table and "confident unmatched / frame" in table
     rows = json.loads(out.with_suffix(".json").read_text())["pop_rcnn_v_lite"]
     assert rows["Car labels"] >= 1 and 0 <= rows["Car recall BEV 0.5 (%)"] <= 100
+
+
+def test_dontcare_cover_is_the_share_of_the_detection_inside() -> None:
+    det = np.array([[0, 0, 10, 10], [0, 0, 10, 10], [20, 20, 20, 30], [100, 100, 110, 110]], float)
+    dc = np.array([[0, 0, 6, 10], [5, 0, 100, 100]], float)
+    cover = real_scans.dontcare_cover(det, dc)
+    np.testing.assert_allclose(cover, [0.6, 0.6, 0.0, 0.0])  # best region; an empty box covers nothing
+    assert real_scans.dontcare_cover(det, dc[:0]).tolist() == [0, 0, 0, 0]
+    assert real_scans.dontcare_cover(det[:0], dc).shape == (0,)
+
+
+def test_bad_arguments_exit_2(tmp_path: Path) -> None:
+    for args, msg in (
+        (["--data", str(tmp_path)], "no point files"),
+        (["--models", str(tmp_path / "x.safetensors")], "no such checkpoint"),
+    ):
+        (tmp_path / "training").mkdir(exist_ok=True)
+        r = subprocess.run(
+            [sys.executable, "benchmarks/real_scans.py", *args], cwd=REPO, capture_output=True, text=True
+        )
+        assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1 and msg in r.stderr

@@ -22,12 +22,12 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from detector.cli import ArgumentParser, UsageError, parse, run_guarded
-from detector.data.sim.dataset import dataset_preset
+from detector.data.sim.dataset import PRESETS, dataset_preset
 from detector.data.sim.writer import MAX_FRAMES, write_dataset
 
 __all__ = ["main"]
 
-PRESET_NAMES = ("kitti", "kitti_measured", "waymo", "hdl32")
+PRESET_NAMES = tuple(PRESETS)
 MAX_WORKERS = 256
 
 
