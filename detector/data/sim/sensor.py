@@ -9,6 +9,8 @@ A sensor is a :class:`SensorConfig` (frozen); three presets are provided:
 * ``hdl32e`` (nuScenes-like): 32 lasers from +10.67 deg to -30.67 deg in 4/3 deg steps, 0.16 deg azimuth, 1.84 m high.
 * ``waymo_top``: a Waymo-like 64-beam top LiDAR, +2.4 deg to -17.6 deg with the spacing growing away from the
   horizon, 0.1358 deg azimuth (2650 columns), 2.1 m high, 75 m maximum range.
+* ``hdl64e_kitti``: the HDL-64E as the real KITTI scans show it (:func:`hdl64e_kitti`: coarser azimuth, 80 m, less
+  dropout, the intensity fade, the hood's shadow).
 
 Return model (applied by :func:`simulate_returns` to the first hit of every ray):
 
@@ -22,7 +24,9 @@ Return model (applied by :func:`simulate_returns` to the first hit of every ray)
 * range noise is Gaussian (``range_noise_std_m``); the intensity is
   ``rho * (intensity_floor + (1 - intensity_floor) * g(theta))`` times a fixed per-laser gain and log-normal speckle,
   clipped to [0, 1] and quantised to 0.01 like KITTI's reflectance column (a share ``zero_intensity_prob`` of returns
-  reads 0, as in KITTI); specular materials (glass) lose a further share of their returns.
+  reads 0, as in KITTI); specular materials (glass) lose a further share of their returns;
+* optionally (``intensity_fade_width`` > 0) the intensity fades with the detection margin ``ln(P / P50)``, so weak
+  returns read 0 as in KITTI, and rays that cross the vehicle's own body (``ego_occluder``) return nothing.
 
 Points are produced in the LiDAR frame (x forward, y left, z up, origin at the optical centre), ordered like a KITTI
 scan: ring by ring from the top beam down, each ring by increasing azimuth starting behind the sensor (-180 deg).
@@ -165,11 +169,12 @@ def hdl64e_kitti() -> SensorConfig:
     """The HDL-64E as KITTI's scans show it (measured on the real scans with ``benchmarks/sim_vs_real.py``).
 
     Against :func:`hdl64e`: 0.18 deg azimuth steps (the real median is 0.179-0.180); returns to 80 m (the real scans
-    end at 78.5-80.0 m); 1 % isolated dropout (real single-firing gaps: 0.2-1.4 % of the firings within 25 m in front,
-    against 4 % with 3 %); the intensity fade (``intensity_fade_margin`` / ``intensity_fade_width``) fitted to the
-    real mean intensity and share of zeros by range (real: 54 % zeros off the ground at 40-50 m, 79 % at 50-70 m; the
-    nominal sensor: 7 %); and the hood ahead (``ego_occluder``, fitted), which the seven lowest lasers do not see past:
-    nothing within +-10 deg (laser 57) to +-20 deg (laser 63) of straight ahead.
+    end at 78.5-80.0 m); 1 % isolated dropout (real single-firing gaps: 0.2-1.4 % of the firings within 25 m in
+    front; 4 % with 3 % dropout, 2.4 % with 1 %, as glass, foliage and weak returns add theirs); the intensity fade
+    (``intensity_fade_margin`` / ``intensity_fade_width``) fitted to the real mean intensity and share of zeros by
+    range (real: 54 % zeros off the ground at 40-50 m, 79 % at 50-70 m; the nominal sensor: 7 %); and the hood
+    ahead (``ego_occluder``, fitted), which the seven lowest lasers do not see past: nothing within +-10 deg
+    (laser 57) to +-20 deg (laser 63) of straight ahead.
 
     The nominal elevations stay: beyond 30 m the real lasers lie 0.1-0.3 deg above them; nearer, their apparent
     elevation (seen from the LiDAR origin) rises by up to 1.2 deg at 10 m, as the lasers sit some 0.27 m above the
