@@ -43,10 +43,14 @@ def test_the_nominal_kitti_preset_is_unchanged() -> None:
 
 
 def _inside_brute_force(dirs: np.ndarray, box: tuple[float, ...]) -> np.ndarray:
-    t = np.arange(0.0, 12.0, 0.002)
-    p = dirs[:, None, :] * t[None, :, None]
+    """Whether a point every 2 mm along each ray (to 4 m, past both test boxes) lies in the box; in chunks of rays."""
+    t = np.arange(0.0, 4.0, 0.002)
     lo, hi = np.array(box[0::2]), np.array(box[1::2])
-    return np.all((p >= lo) & (p <= hi), axis=2).any(axis=1)
+    out = np.zeros(len(dirs), bool)
+    for i in range(0, len(dirs), 512):
+        p = dirs[i : i + 512, None, :] * t[None, :, None]
+        out[i : i + 512] = np.all((p >= lo) & (p <= hi), axis=2).any(axis=1)
+    return out
 
 
 def test_blocked_rays_match_marching_along_each_ray() -> None:
