@@ -8,7 +8,9 @@ fine-tuned model side by side on the real labelled scans (recall at BEV IoU 0.5 
 unmatched detections per frame): the difference between the fine-tuned columns is the preset's, not the extra
 training's (issue #19: "measure each change by the real-scan numbers").
 
-Every step is skipped when its output exists in ``--work``, so a stopped run continues.
+Every step is skipped when its output exists in ``--work``, so a stopped run continues. On a machine busy with other
+trainings, ``OMP_NUM_THREADS=1`` keeps the fine-tuning from oversubscribing the cores (10 s instead of 1.8 s per
+Voxel-RCNN lite iteration on 2 cores beside two trainers).
 
 Run: ``python benchmarks/sim_to_real.py [--checkpoint pop_rcnn_v_lite] [--presets kitti kitti_measured]
 [--frames 600] [--iters 300] [--lr 0.0005] [--work DIR] [--data DIR ...] [--out report.md]``.
