@@ -17,16 +17,16 @@ or validate — and reproduces the uninterrupted run exactly for a fixed seed: a
 (seed, epoch, index), the epoch order by (seed, epoch), and the RNGs of dropout and RoI sampling are restored.
 
 ``--init-from CHECKPOINT`` starts the run from trained weights instead of random ones (fine-tuning, OpenPCDet's
-``--pretrained_model``): one of ours (``.safetensors``) or an OpenPCDet checkpoint (``.pth``, its model ``.yaml`` beside
-it); the network of ``--preset`` (with ``--set``) must have the same tensors, or it is a one-line error naming the
-first that differs. The run trains with its own config (score thresholds, NMS, ... may differ from the checkpoint's)
-and records the source and the SHA-256 of its weights in ``init_from.json``.
+``--pretrained_model``): one of ours (``.safetensors``) or an OpenPCDet checkpoint (``.pth``; its model yaml beside it
+or given with ``--openpcdet-cfg``, ``--cfg-root`` for its ``_BASE_CONFIG_``); the network of ``--preset`` (with
+``--set``) must have the same tensors, or it is a one-line error naming the first that differs. The run trains with
+its own config (score thresholds, NMS, ... may differ from the checkpoint's) and records the source and the SHA-256
+of its weights in ``init_from.json``.
 
 The data, the GT database, the ``--init-from`` weights and (with ``--resume``) the resume point are read before the
-run folder is touched; a run
-that stops (an error, Ctrl-C, SIGTERM) before its first resume point removes what it wrote (and the run folder, if it
-created it), so the folder holds either a resumable run or nothing of this one. A ``state.pt`` that cannot be read
-is a one-line error naming it.
+run folder is touched; a run that stops (an error, Ctrl-C, SIGTERM) before its first resume point removes what it
+wrote (and the run folder, if it created it), so the folder holds either a resumable run or nothing of this one. A
+``state.pt`` that cannot be read is a one-line error naming it.
 
 Validation comes in as a callable (:data:`Validation`: model, iteration → metric name → value), called every
 ``val_every`` epochs and logged to ``val_log.csv``; this package never imports the workbench, whose KITTI validation
