@@ -55,19 +55,23 @@ def laser_ids(points: np.ndarray) -> np.ndarray:
     return wraps - wraps.min()
 
 
+def ground_mode(z: np.ndarray) -> float:
+    """The most common height among ``z`` in 2 cm bins from -3 m to 0 m (the ground, seen from the sensor)."""
+    hist, edges = np.histogram(z, bins=np.arange(-3.0, 0.0, 0.02))
+    return float(edges[np.argmax(hist)] + 0.01)
+
+
 def scan_stats(points: np.ndarray) -> dict[str, float]:
     """Statistics of one (N, 4) scan in KITTI point order."""
     x, y, z, inten = (points[:, i].astype(np.float64) for i in range(4))
     r = np.hypot(x, y)
     az = np.degrees(np.arctan2(y, x))
     el = np.degrees(np.arctan2(z, r))
-    near = (r > 4) & (r < 20)
-    hist, edges = np.histogram(z[near], bins=np.arange(-3.0, 0.0, 0.02))
     return {
         "points": float(points.shape[0]),
         "points_front_45deg": float(np.sum((np.abs(az) <= 45) & (x > 0))),
         "lasers": float(len(np.unique(laser_ids(points)))),
-        "ground_z_m": float(edges[np.argmax(hist)] + 0.01),
+        "ground_z_m": ground_mode(z[(r > 4) & (r < 20)]),
         "elevation_min_deg": float(el.min()),
         "elevation_max_deg": float(el.max()),
         "intensity_mean": float(inten.mean()),
@@ -95,8 +99,7 @@ def fit_ground(points: np.ndarray, r_min: float = 4.0, r_max: float = 25.0) -> n
     x, y, z = (points[:, i].astype(np.float64) for i in range(3))
     r = np.hypot(x, y)
     near = (r > r_min) & (r < r_max)
-    hist, edges = np.histogram(z[near], bins=np.arange(-3.0, 0.0, 0.02))
-    plane = np.array([0.0, 0.0, edges[np.argmax(hist)] + 0.01])
+    plane = np.array([0.0, 0.0, ground_mode(z[near])])
     a = np.stack([x, y, np.ones_like(x)], axis=1)
     for tol in (0.25, 0.15, 0.10):
         m = near & (np.abs(a @ plane - z) < tol)
