@@ -9,16 +9,25 @@ iteration on (SWA, ``python -m detector.train.swa``; ``--swa-from K`` moves the 
 snapshot alone), and every export gets its BatchNorm statistics recomputed (precise BN). For the final models both
 candidates, the final weights and SWA, are scored on a selection set (``WORK/sim_select``, its own seed) and the one
 with the higher mean 3D AP R40 Moderate over Car, Pedestrian and Cyclist ships (a tie ships the final weights): a rule
-fixed before any validation number of these runs was seen (:func:`choose`). Then, for both presets side by side, it
+fixed before any validation number of these runs was seen (:func:`choose`).
+
+Sim-to-real step (final models, when ``WORK/sim_measured`` exists; the recipe makes it): the chosen weights of both
+presets are fine-tuned on simulated frames of the ``kitti_measured`` preset (the sensor and scene fitted to the real
+KITTI scans by ``benchmarks/sim_vs_real.py``): ``--finetune-iters`` iterations (300), batch 2, one-cycle peak LR
+``--finetune-lr`` (5e-4), seed 0, into ``WORK/run_<preset>_measured/``. The fine-tuned pair replaces the pair it
+started from only if, for both presets, its mean Moderate AP on the nominal selection set is at most
+:data:`FT_TOLERANCE` (1.0) below and on the ``kitti_measured`` selection set ``WORK/sim_select_measured`` above
+(:func:`ship_finetuned`, fixed before any fine-tuned number was seen; the real scans never choose). Then, for both
+presets side by side, it
 
 1. evaluates each exported checkpoint on ``WORK/sim_val`` with ``python -m workbench.evaluate`` (kept in
-   ``WORK/eval_<export>/``; skipped when its ``metrics.csv`` exists), and the candidate not shipped (the snapshot
-   alone, or SWA) too, for reference;
+   ``WORK/eval_<export>/``; skipped when its ``metrics.csv`` exists), and the candidates not shipped (the snapshot
+   alone or SWA, the weights before or after fine-tuning) too, for reference;
 2. measures CPU inference time per frame with ``benchmarks/bench_detector.py`` on the shipped demo frame;
 3. plots the training curves from ``train_log.csv`` (``training_curves.png``) and the Waymo-style AP by range
    (``range_breakdown.png``);
-4. runs ``benchmarks/real_scans.py`` on the real labelled scans of ``../shared/data`` (when present), the new models
-   beside the ones they replace;
+4. runs ``benchmarks/real_scans.py`` on the real labelled scans of ``../shared/data`` (when present): the models before
+   and after fine-tuning beside the ones they replace (``--previous``, default the checkpoints in ``--out``);
 5. copies the checkpoints into ``assets/models/`` and writes ``README.md``: data, commands, training time, the choice
    between final weights and SWA, the KITTI 3D AP R40 table, the Waymo-style range breakdown with POP − Voxel per
    cell, the real-scan report, timings, and where the acceptance targets of issue 19 stand.
@@ -51,6 +60,7 @@ OUT = REPO / "assets" / "models"
 PRESETS = {"pop_rcnn_v_lite": "POP-RCNN-V lite", "voxel_rcnn_lite": "Voxel-RCNN lite"}
 TARGETS = {"Car": 85.0, "Pedestrian": 58.0, "Cyclist": 78.0}  # issue 19: POP-RCNN-V lite, 3D AP R40 Moderate
 LIMIT_MB = 25.0
+FT_TOLERANCE = 1.0  # mean Moderate AP points the fine-tuned models may lose on the nominal selection set
 STAGES = ("backbone3d", "bev", "rpn", "pop_pool", "pop_fuse", "roi_head")
 
 
@@ -58,6 +68,29 @@ def fmt(v: float, n_gt: int | None = None) -> str:
     if v is None or (isinstance(v, float) and np.isnan(v)):
         return "n/a"
     return f"{v:.2f}" + ("†" if n_gt is not None and 0 < n_gt < 41 else "")
+
+
+OTHER_SETS = (  # (role, folder, split, preset option) of the sets beside train and validation, when present
+    ("selection (final or SWA)", "sim_select", "val", ""),
+    ("sim-to-real fine-tuning", "sim_measured", "train", "--preset kitti_measured "),
+    ("sim-to-real selection", "sim_select_measured", "val", "--preset kitti_measured "),
+)
+
+
+def data_row(work: Path, role: str, folder: str, split: str, option: str) -> str:
+    """A row of the card's data table: the command that makes ``WORK/folder`` and its labels per class."""
+    n = len((work / folder / "ImageSets" / f"{split}.txt").read_text().split())
+    c = class_counts(work / folder, split)
+    other = sum(c.values()) - sum(c[k] for k in TARGETS)
+    cmd = f"python -m detector.data.sim --out WORK/{folder} {option}--frames {n} --seed {sim_seed(work / folder)} "
+    cmd += f"--split-val {1 if split == 'val' else 0}"
+    return f"| {role} | `{cmd}` | {n} | {c['Car']} | {c['Pedestrian']} | {c['Cyclist']} | {other} |"
+
+
+def sim_seed(root: Path) -> object:
+    """The simulator seed of a dataset (``sim_config.json``), ``"?"`` when it has none."""
+    cfg_file = root / "sim_config.json"
+    return json.loads(cfg_file.read_text())["seed"] if cfg_file.is_file() else "?"
 
 
 def class_counts(root: Path, split: str) -> Counter:
@@ -82,13 +115,48 @@ def moderate_ap(m: pd.DataFrame, category: str) -> float:
     return float(sel.value.iloc[0]) if len(sel) else float("nan")
 
 
+def mean_moderate(m: pd.DataFrame) -> float:
+    """Mean 3D AP R40 Moderate over the classes of :data:`TARGETS` (a missing class counts 0)."""
+    return float(np.mean([np.nan_to_num(moderate_ap(m, c)) for c in TARGETS]))
+
+
 def choose(scores: dict[str, pd.DataFrame]) -> tuple[str, dict[str, float]]:
     """The rule that picks the shipped weights among candidates (``{"final": metrics, "SWA": metrics}`` on the
     selection set): the highest mean 3D AP R40 Moderate over the classes of :data:`TARGETS` (a missing class counts 0);
     a tie goes to the first candidate. Returns the chosen name and every candidate's mean."""
-    means = {k: float(np.mean([np.nan_to_num(moderate_ap(m, c)) for c in TARGETS])) for k, m in scores.items()}
+    means = {k: mean_moderate(m) for k, m in scores.items()}
     best = max(means.values())
     return next(k for k, v in means.items() if v == best), means
+
+
+def ship_finetuned(means: dict[str, dict[str, float]]) -> bool:
+    """The rule that decides whether the fine-tuned models replace the ones they started from. ``means[preset]`` holds
+    the mean Moderate AP (:func:`mean_moderate`) of ``"before"``/``"after"`` fine-tuning on the nominal selection set
+    (keys ``"before"``, ``"after"``) and on the ``kitti_measured`` one (``"before measured"``, ``"after measured"``).
+    True when, for every preset, the fine-tuned model loses at most :data:`FT_TOLERANCE` on the nominal set and gains
+    on the measured one: both presets change together, so the POP − Voxel comparison stays between equals."""
+    return all(
+        m["after"] >= m["before"] - FT_TOLERANCE and m["after measured"] > m["before measured"] for m in means.values()
+    )
+
+
+def finetune(ckpt: Path, preset: str, work: Path, iters: int, lr: float) -> Path:
+    """``ckpt`` fine-tuned on ``WORK/sim_measured`` (resumable, kept in ``WORK/run_<preset>_measured``), exported as
+    ``WORK/export/<preset>_<ckpt stem>_ft_measured.safetensors`` (+ ``.json``)."""
+    from detector.checkpoint import read_checkpoint_config
+    from detector.train.loop import TrainConfig, train
+
+    run = work / f"run_{preset}_measured"
+    export = work / "export" / f"{ckpt.stem}_ft_measured.safetensors"
+    if not export.is_file():
+        if not (run / "model.safetensors").is_file():
+            resume = (run / "state.pt").is_file()
+            tc = TrainConfig(iters=iters, batch_size=2, lr=lr, seed=0)
+            cfg = read_checkpoint_config(ckpt)
+            train(cfg, work / "sim_measured", run, tc, resume=resume, init_from=None if resume else ckpt)
+        for ext in (".safetensors", ".json"):
+            shutil.copy((run / "model").with_suffix(ext), export.with_suffix(ext))
+    return export
 
 
 def kitti_table(metrics: dict[str, pd.DataFrame]) -> str:
@@ -170,16 +238,17 @@ def swa(ckpts: list[Path], work: Path, out: Path, frames: int) -> Path:
     return out
 
 
-def real_scans(ckpts: dict[str, Path], shipped: Path, out: Path) -> str | None:
-    """``benchmarks/real_scans.py`` on the real labelled scans of ``../shared/data``: the new models beside the ones
-    in ``shipped`` (the previous demo models, before they are replaced); None when the real scans are absent."""
+def real_scans(models: dict[str, Path], previous: Path, out: Path) -> str | None:
+    """``benchmarks/real_scans.py`` on the real labelled scans of ``../shared/data``: ``models`` (column title ->
+    checkpoint) beside the checkpoints in ``previous`` (the previous demo models, before they are replaced); None
+    when the real scans are absent."""
     if not (REPO.parent / "shared" / "data" / "kitti").is_dir():
         return None
     if not out.is_file():
-        models = [f"{PRESETS[k]} (new)={p}" for k, p in ckpts.items()]
-        models += [f"{PRESETS[k]} (previous)={shipped / f'{k}.safetensors'}" for k in PRESETS
-                   if (shipped / f"{k}.safetensors").is_file()]  # fmt: skip
-        cmd = [sys.executable, str(REPO / "benchmarks" / "real_scans.py"), "--models", *models, "--out", str(out)]
+        cols = [f"{k}={p}" for k, p in models.items()]
+        cols += [f"{PRESETS[k]} (previous)={previous / f'{k}.safetensors'}" for k in PRESETS
+                 if (previous / f"{k}.safetensors").is_file()]  # fmt: skip
+        cmd = [sys.executable, str(REPO / "benchmarks" / "real_scans.py"), "--models", *cols, "--out", str(out)]
         subprocess.run(cmd, check=True, cwd=REPO)
     return out.read_text()
 
@@ -215,6 +284,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                    "shipped iteration; 0 = the snapshot alone)")  # fmt: skip
     p.add_argument("--select", type=Path, help="selection set that picks final weights or SWA (default: "
                    "WORK/sim_select; the final models need it)")  # fmt: skip
+    p.add_argument("--finetune-iters", type=int, default=300, help="sim-to-real fine-tuning iterations (300)")
+    p.add_argument("--finetune-lr", type=float, default=0.0005, help="its one-cycle peak learning rate (5e-4)")
+    p.add_argument("--previous", type=Path, help="the demo models the new ones replace, for the real-scan report "
+                   "(default: the checkpoints in --out)")  # fmt: skip
     args = p.parse_args(argv)
     work: Path = args.work
     tag = f"iter_{args.iteration:06d}" if args.iteration else "model"
@@ -262,20 +335,45 @@ def main(argv: Sequence[str] | None = None) -> int:
             ckpt = plain
         ckpts[preset] = ckpt
         metrics[title] = evaluate(ckpt, work / "sim_val", work / f"eval_{ckpt.stem}", args.frames_limit)
+    real_models = {f"{PRESETS[k]} (new)": c for k, c in ckpts.items()}
+    ft_means: dict[str, dict[str, float]] = {}
+    ship_ft = False
+    if tag == "model" and (work / "sim_measured").is_dir():  # sim-to-real fine-tuning (module docstring)
+        select_m = work / "sim_select_measured"
+        for need in (work / "sim_measured" / "gt_database" / "index.json", select_m / "ImageSets" / "val.txt"):
+            if not need.is_file():
+                raise SystemExit(f"model_card: {need} not found (bash scripts/train_demo_models.sh makes it)")
+        ft = {k: finetune(c, k, work, args.finetune_iters, args.finetune_lr) for k, c in ckpts.items()}
+        for k in PRESETS:
+            ft_means[k] = {
+                f"{when}{suffix}": mean_moderate(evaluate(c, data, work / f"{prefix}_{c.stem}", args.frames_limit))
+                for when, c in (("before", ckpts[k]), ("after", ft[k]))
+                for suffix, data, prefix in (("", select, "select"), (" measured", select_m, "select_measured"))
+            }
+        ship_ft = ship_finetuned(ft_means)
+        real_models = {f"{PRESETS[k]} (before fine-tuning)": c for k, c in ckpts.items()}
+        real_models |= {f"{PRESETS[k]} (fine-tuned kitti_measured)": c for k, c in ft.items()}
+        for k, title in PRESETS.items():
+            other, label = (ckpts[k], "before fine-tuning") if ship_ft else (ft[k], "fine-tuned on kitti_measured")
+            alone[f"{title}, {label} (not shipped)"] = evaluate(
+                other, work / "sim_val", work / f"eval_{other.stem}", args.frames_limit
+            )
+            if ship_ft:
+                ckpts[k] = ft[k]
+                metrics[title] = evaluate(ft[k], work / "sim_val", work / f"eval_{ft[k].stem}", args.frames_limit)
     iteration = args.iteration or int(min(int(lg["iteration"].max()) for lg in logs.values()))
     n_train = len((work / "sim_train" / "ImageSets" / "train.txt").read_text().split())
     n_val = len((work / "sim_val" / "ImageSets" / "val.txt").read_text().split())
-    seeds = {}
-    for name in ("sim_train", "sim_val"):
-        cfg_file = work / name / "sim_config.json"
-        seeds[name] = json.loads(cfg_file.read_text())["seed"] if cfg_file.is_file() else "?"
+    seeds = {name: sim_seed(work / name) for name in ("sim_train", "sim_val")}
     per_epoch = -(-n_train // train_cfgs["pop_rcnn_v_lite"]["batch_size"])
     tc = train_cfgs["pop_rcnn_v_lite"]
     total = tc["iters"] or tc["epochs"] * per_epoch
     timing = bench(ckpts, work / f"bench_{ckpts['pop_rcnn_v_lite'].stem}.json", args.threads)
 
     args.out.mkdir(parents=True, exist_ok=True)
-    real = real_scans(ckpts, args.out, work / f"real_scans_{ckpts['pop_rcnn_v_lite'].stem}.md")
+    previous = args.previous or args.out
+    real_out = work / f"real_scans_{ckpts['pop_rcnn_v_lite'].stem}{'_ft' if ft_means else ''}.md"
+    real = real_scans(real_models, previous, real_out)
     plot_curves(logs, total, args.out / "training_curves.png")
     save_figure(plot_range_comparison(metrics), args.out / "range_breakdown.png")
     for preset, ckpt in ckpts.items():
@@ -303,7 +401,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         for k, r in res.items()
     )
     state = (
-        "final models (end of the schedule)"
+        "final models at the end of the schedule"
         if tag == "model"
         else f"**interim snapshots at iteration {iteration} of {total}** — training is not finished"
     )
@@ -311,12 +409,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         state += "; weights averaged over the snapshots at iterations " + ", ".join(
             map(str, averaged["pop_rcnn_v_lite"])
         )
+    if ship_ft:
+        state += ", then fine-tuned on frames of the simulator's `kitti_measured` preset, fitted to real KITTI scans"
     frames_note = f"the first {args.frames_limit} frames of " if args.frames_limit else ""
     swa_text = ""
     if chosen:
         n_select = len((select / "ImageSets" / "val.txt").read_text().split())
-        select_cfg = select / "sim_config.json"
-        select_seed = json.loads(select_cfg.read_text())["seed"] if select_cfg.is_file() else "?"
+        select_seed = sim_seed(select)
         swa_text = f"""### Final weights or SWA
 
 Two candidates per model: the final weights, and the mean of the snapshots from half the schedule on (stochastic weight
@@ -339,6 +438,44 @@ averaging, Izmailov et al. 2018: `python -m detector.train.swa --checkpoints RUN
 `scripts/model_card.py` — every kept snapshot from half the shipped iteration on — not by their validation scores).
 At a high learning rate each snapshot carries a bias of its own in z and heading that the average cancels; the KITTI
 table lists the last snapshot alone for comparison.
+
+"""
+    ft_text = ""
+    if ft_means:
+        n_m = len((work / "sim_measured" / "ImageSets" / "train.txt").read_text().split())
+        n_sm = len((work / "sim_select_measured" / "ImageSets" / "val.txt").read_text().split())
+        ft_rows = "\n".join(
+            f"| {PRESETS[k]} | {m['before']:.2f} | {m['after']:.2f} | {m['after'] - m['before']:+.2f} | "
+            f"{m['before measured']:.2f} | {m['after measured']:.2f} | {m['after measured'] - m['before measured']:+.2f} |"
+            for k, m in ft_means.items()
+        )
+        ft_hours = {
+            k: pd.read_csv(work / f"run_{k}_measured" / "train_log.csv")["seconds"].sum() / 3600 for k in PRESETS
+        }
+        ft_text = f"""### Sim-to-real fine-tuning
+
+The simulator's `kitti_measured` preset is fitted to the real KITTI scans (`python benchmarks/sim_vs_real.py`: the
+sensor's intensity fade with range, 80 m range, 0.18° steps, the hood's shadow, a rising ground, unlabelled roadside
+clutter). The weights chosen above are fine-tuned on {n_m} frames of it (`python -m detector.data.sim --out
+WORK/sim_measured --preset kitti_measured --frames {n_m} --seed {sim_seed(work / 'sim_measured')} --split-val 0`, GT database), both
+presets alike ({', '.join(f'{PRESETS[k]} {h:.2f} h' for k, h in ft_hours.items())} of compute; the fine-tuned models keep
+their run's BatchNorm moving averages, which by the end of it describe `kitti_measured` frames):
+
+```
+python -m detector.train --preset PRESET --data WORK/sim_measured --out WORK/run_PRESET_measured \\
+    --init-from WORK/export/CHOSEN.safetensors --iters {args.finetune_iters} --batch-size 2 --lr {args.finetune_lr} --seed 0
+```
+
+The rule, fixed in `scripts/model_card.py` (`ship_finetuned`) before any fine-tuned number was seen: the fine-tuned
+models ship only if, for both presets, their mean 3D AP R40 Moderate (Car, Pedestrian, Cyclist) on the nominal
+selection set drops by at most {FT_TOLERANCE:.1f} and rises on a `kitti_measured` selection set ({n_sm} frames, `--preset
+kitti_measured --seed {sim_seed(work / 'sim_select_measured')}`); both presets change together. The real scans never choose.
+
+| model | nominal selection, before | after | Δ | kitti_measured selection, before | after | Δ |
+|---|---:|---:|---:|---:|---:|---:|
+{ft_rows}
+
+**{'The fine-tuned models ship.' if ship_ft else 'The fine-tuned models do not ship; they are listed below for comparison.'}**
 
 """
     real_text = (
@@ -375,8 +512,9 @@ Simulated with `detector.data.sim` (ray-cast HDL-64E-like sensor, procedural str
 |---|---|---:|---:|---:|---:|---:|
 | train | `python -m detector.data.sim --out WORK/sim_train --frames {n_train} --seed {seeds['sim_train']} --split-val 0` | {n_train} | {train_counts['Car']} | {train_counts['Pedestrian']} | {train_counts['Cyclist']} | {sum(train_counts.values()) - sum(train_counts[c] for c in TARGETS)} |
 | validation | `python -m detector.data.sim --out WORK/sim_val --frames {n_val} --seed {seeds['sim_val']} --split-val 1` | {n_val} | {val_counts['Car']} | {val_counts['Pedestrian']} | {val_counts['Cyclist']} | {sum(val_counts.values()) - sum(val_counts[c] for c in TARGETS)} |
-
-The validation set comes from another seed: no frame, street or object is shared with the training set.
+""" + "".join(data_row(work, *row) + "\n" for row in OTHER_SETS if (work / row[1] / "ImageSets" / f"{row[2]}.txt").is_file()) + f"""
+The validation set comes from another seed: no frame, street or object is shared with the training set (nor with
+the selection sets, which choose among candidate weights and are never reported as accuracy).
 
 ## Training
 
@@ -413,7 +551,7 @@ moving averages that BatchNorm keeps lag the weights badly enough to break the e
 """
         if args.precise_bn
         else "BatchNorm statistics are the training run's moving averages.\n"
-    ) + f"""
+    ) + ft_text + f"""
 
 ## Accuracy on the validation set
 
@@ -457,9 +595,10 @@ threads, this project's 2-core machine; seconds):
 
 ## Limits
 
-- Trained and validated on simulated LiDAR only: expect lower accuracy on real KITTI or Waymo frames (other
-  intensities, ground, clutter and label conventions); fine-tune with `python -m detector.train --preset PRESET` on
-  your data.
+- Trained and validated on simulated LiDAR only (the sim-to-real step too: simulated frames made to look like real
+  KITTI scans): expect lower accuracy on real KITTI or Waymo frames (other objects, clutter and label conventions;
+  the real-scan table above); fine-tune with `python -m detector.train --preset PRESET --init-from
+  assets/models/PRESET.safetensors` on your data.
 - Narrow `lite` presets sized for CPU training: every stage of the paper's design, far fewer channels than the paper.
 """
     with atomic_write(args.out / "README.md") as f:

@@ -93,6 +93,17 @@ main() {
   if [[ ! -f "$work/sim_select/ImageSets/val.txt" ]]; then
     $py -m detector.data.sim --out "$work/sim_select" --frames 100 --seed 11 --split-val 1 --workers 2
   fi
+  # the sim-to-real fine-tuning of scripts/model_card.py: 600 frames of the kitti_measured preset (the sensor and scene
+  # fitted to the real KITTI scans by benchmarks/sim_vs_real.py) and a selection set of it (seed 13)
+  if [[ ! -f "$work/sim_measured/ImageSets/train.txt" ]]; then
+    $py -m detector.data.sim --out "$work/sim_measured" --preset kitti_measured --frames 600 --seed 2026 --split-val 0 --workers 2
+  fi
+  if [[ ! -f "$work/sim_measured/gt_database/index.json" ]]; then
+    $py -m detector.train.gt_database --data "$work/sim_measured"
+  fi
+  if [[ ! -f "$work/sim_select_measured/ImageSets/val.txt" ]]; then
+    $py -m detector.data.sim --out "$work/sim_select_measured" --preset kitti_measured --frames 100 --seed 13 --split-val 1 --workers 2
+  fi
 
   if [[ -f "$parked/data_fingerprint.txt" && "$(fingerprint)" != "$(cat "$parked/data_fingerprint.txt")" ]]; then
     echo "error: $work/sim_train differs from the data the parked runs in $parked/ were trained on" >&2
@@ -127,12 +138,12 @@ main() {
   fi
 
   # 3. export (final weights or SWA of the snapshots from half the schedule on, picked on the selection set; precise
-  #    BN), evaluation on the validation set, the model card, all into assets/models/ (scripts/model_card.py).
+  #    BN), the sim-to-real fine-tuning on kitti_measured (shipped only by its fixed rule), evaluation on the validation
+  #    set, the model card, all into assets/models/ (scripts/model_card.py).
   $py scripts/model_card.py --work "$work"
   if [[ -d "$parked" ]]; then
     echo "the models are shipped: the parked resume points in $parked/ can go (git rm -r $parked)"
   fi
 }
 
-main "$@"
-exit
+main "$@"; exit  # one line: bash reads no further from this file once main has run, even if it changed

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import hashlib
 import re
-from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -13,7 +12,7 @@ import torch
 
 from detector.boxes import count_points_in_boxes, iou_3d
 from detector.checkpoint import load_checkpoint
-from detector.config import DataConfig, preset
+from detector.config import preset
 from detector.data.kitti import KittiDataset
 from workbench.analysis.matching import MATCH_IOU
 from workbench.session import DEMO_MODELS
@@ -29,9 +28,8 @@ def test_shipped_model_files(name: str) -> None:
         assert path.is_file(), path
         assert path.stat().st_size <= 25e6, (path, path.stat().st_size)
     model = load_checkpoint(weights)  # strict: every tensor present with its shape, config validated
-    # the shipped model is the preset it claims (stale if the preset changes), except for the camera-FOV crop: the
-    # presets crop now (data.fov_points_only), the demo models were trained on whole frames and must run on them
-    assert model.cfg == replace(preset(name), data=DataConfig(fov_points_only=False))
+    # the shipped model is the preset it claims (stale if the preset changes), camera-FOV crop included (v2)
+    assert model.cfg == preset(name)
 
 
 def test_model_card_names_the_shipped_files() -> None:

@@ -117,20 +117,20 @@ def test_a_saved_config_without_a_data_section_loads_without_the_crop(tmp_path: 
     assert read_checkpoint_config(on).data.fov_points_only and load_checkpoint(on).cfg.data.fov_points_only
 
 
-def test_the_demo_models_still_load_without_the_crop() -> None:
-    """The shipped demo models were trained on whole frames: every way of loading them keeps the crop off."""
+def test_the_demo_models_crop_like_their_presets() -> None:
+    """The shipped demo models (v2) were trained on camera-FOV-cropped frames: every way of loading them crops."""
     for name, weights in DEMO_MODELS.items():
-        assert "data" not in json.loads(weights.with_suffix(".json").read_text())
-        assert load_checkpoint(weights).cfg.data.fov_points_only is False, name
-        assert load_demo_model(name).cfg.data.fov_points_only is False, name
-        assert preset(name).data.fov_points_only, name  # while the preset of the same name crops
+        assert json.loads(weights.with_suffix(".json").read_text())["data"]["fov_points_only"] is True, name
+        assert load_checkpoint(weights).cfg.data.fov_points_only is True, name
+        assert load_demo_model(name).cfg.data.fov_points_only is True, name
+        assert preset(name).data.fov_points_only, name
     default, warning = resolve_model(None, None, "cpu")
-    assert warning is None and default.cfg.data.fov_points_only is False
+    assert warning is None and default.cfg.data.fov_points_only is True
     # --checkpoint with --preset: the preset's architecture, the checkpoint's frame pipeline; --set still decides last
     demo = str(DEMO_MODELS["pop_rcnn_v_lite"])
-    assert resolve_model(demo, "pop_rcnn_v_lite", "cpu")[0].cfg.data.fov_points_only is False
-    on = resolve_model(demo, "pop_rcnn_v_lite", "cpu", overrides=["data.fov_points_only=true"])[0]
-    assert on.cfg.data.fov_points_only is True
+    assert resolve_model(demo, "pop_rcnn_v_lite", "cpu")[0].cfg.data.fov_points_only is True
+    off = resolve_model(demo, "pop_rcnn_v_lite", "cpu", overrides=["data.fov_points_only=false"])[0]
+    assert off.cfg.data.fov_points_only is False
 
 
 def test_openpcdet_importer_maps_fov_points_only() -> None:

@@ -86,7 +86,11 @@ def test_model_card_from_two_runs(tmp_path: Path, capsys: pytest.CaptureFixture[
     _write_frames(work / "sim_select", 2)
     assert card.main(["--work", str(work), "--out", str(outf), "--threads", "1"]) == 0
     textf = (outf / "README.md").read_text()
-    assert "### Final weights or SWA" in textf and "final models (end of the schedule)" in textf
+    assert (
+        "### Final weights or SWA" in textf
+        and "final models at the end of the schedule" in textf
+        and "| selection (final or SWA) |" in textf
+    )
     assert "## Real KITTI scans" in textf and "| Car recall 3D 0.7 (%) |" in textf and "lite (new) |" in textf
     for preset, title in card.PRESETS.items():
         cands = {"final": f"{preset}_model_pbn64", "SWA": f"{preset}_model_swa1_pbn64"}
@@ -98,6 +102,58 @@ def test_model_card_from_two_runs(tmp_path: Path, capsys: pytest.CaptureFixture[
         assert all(torch.equal(v, expect[k]) for k, v in shipped.items())
         other = "iteration 2 alone" if pick == "SWA" else "SWA"
         assert f"| {title}, {other} (not shipped) |" in textf
+    assert "Sim-to-real" not in textf  # no WORK/sim_measured: no fine-tuning step
+
+    # the sim-to-real step: the chosen weights fine-tuned on kitti_measured frames, shipped only by the fixed rule
+    from detector.train.gt_database import main as gt_database
+
+    _write_frames(work / "sim_measured", 2)
+    assert gt_database(["--data", str(work / "sim_measured")]) == 0
+    outm = tmp_path / "models_ft"
+    argv = ["--work", str(work), "--out", str(outm), "--threads", "1", "--finetune-iters", "1", "--previous", str(outf)]
+    with pytest.raises(SystemExit, match="sim_select_measured"):
+        card.main(argv)
+    _write_frames(work / "sim_select_measured", 2)
+    assert card.main(argv) == 0
+    textm = (outm / "README.md").read_text()
+    assert "### Sim-to-real fine-tuning" in textm and "--iters 1 --batch-size 2 --lr 0.0005" in textm
+    means = {}
+    for preset, title in card.PRESETS.items():
+        before = load_checkpoint(outf / f"{preset}.safetensors").state_dict()  # what the previous card shipped
+        stem = next(p.stem for p in (work / "export").glob(f"{preset}_model_*pbn64.safetensors")
+                    if all(torch.equal(v, before[k]) for k, v in load_checkpoint(p).state_dict().items()))  # fmt: skip
+        ft = work / "export" / f"{stem}_ft_measured.safetensors"
+        tuned = load_checkpoint(ft).state_dict()
+        assert not all(torch.equal(v, before[k]) for k, v in tuned.items())  # one iteration changed the weights
+        assert (work / f"run_{preset}_measured" / "init_from.json").is_file()
+        means[preset] = {
+            f"{when}{suffix}": card.mean_moderate(pd.read_csv(work / f"{prefix}_{s}" / "metrics.csv"))
+            for when, s in (("before", stem), ("after", ft.stem))
+            for suffix, prefix in (("", "select"), (" measured", "select_measured"))
+        }
+        m = means[preset]
+        assert f"| {title} | {m['before']:.2f} | {m['after']:.2f} | {m['after'] - m['before']:+.2f} |" in textm
+    ship = card.ship_finetuned(means)
+    assert ("The fine-tuned models ship." in textm) == ship
+    assert ("then fine-tuned on frames of the simulator's `kitti_measured` preset" in textm) == ship
+    assert (
+        "| sim-to-real fine-tuning | `python -m detector.data.sim --out WORK/sim_measured --preset kitti_measured"
+        in textm
+    )
+    for preset, title in card.PRESETS.items():
+        shipped = load_checkpoint(outm / f"{preset}.safetensors").state_dict()
+        src = load_checkpoint(outf / f"{preset}.safetensors") if not ship else None
+        expect = (
+            src.state_dict()
+            if src
+            else load_checkpoint(next((work / "export").glob(f"{preset}_*_ft_measured.safetensors"))).state_dict()
+        )
+        assert all(torch.equal(v, expect[k]) for k, v in shipped.items())
+        other = "before fine-tuning" if ship else "fine-tuned on kitti_measured"
+        assert f"| {title}, {other} (not shipped) |" in textm
+    # the real-scan report: before and after fine-tuning, beside the previous models (--previous)
+    assert "lite (fine-tuned kitti_measured) |" in textm and "lite (before fine-tuning) |" in textm
+    assert "lite (previous) |" in textm
 
 
 def test_the_selection_rule() -> None:
@@ -119,3 +175,18 @@ def test_the_selection_rule() -> None:
     assert pick == "SWA" and means == pytest.approx({"final": 200 / 3, "SWA": 201 / 3})
     assert card.choose({"final": table(80, 50, 70), "SWA": table(80, 50, 70)})[0] == "final"
     assert card.choose({"final": table(80, 50, 70), "SWA": table(90, None, 90)})[0] == "final"  # 60 < 66.7
+
+
+def test_the_fine_tuning_rule() -> None:
+    """The fine-tuned pair ships when every preset loses at most FT_TOLERANCE on the nominal selection set and gains on
+    the kitti_measured one; one preset failing keeps both."""
+    card = _load_script()
+
+    def m(before: float, after: float, before_m: float, after_m: float) -> dict[str, float]:
+        return {"before": before, "after": after, "before measured": before_m, "after measured": after_m}
+
+    tol = card.FT_TOLERANCE
+    assert card.ship_finetuned({"a": m(80, 80 - tol, 60, 61), "b": m(70, 71, 50, 50.5)})
+    assert not card.ship_finetuned({"a": m(80, 80 - tol - 0.01, 60, 70), "b": m(70, 71, 50, 55)})
+    assert not card.ship_finetuned({"a": m(80, 81, 60, 60), "b": m(70, 71, 50, 55)})  # no gain on measured
+    assert not card.ship_finetuned({"a": m(80, 81, 60, 65), "b": m(70, 68, 50, 55)})  # one preset fails: none ships
