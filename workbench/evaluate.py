@@ -153,7 +153,9 @@ def detector_predictor(
     ``on_detect`` sees each frame's :class:`~workbench.session.DetectedFrame` (named by its frame id; with its trace
     when ``trace``), e.g. to keep the DADCS numbers of every line. ``amp="bf16"`` runs the detector under
     ``torch.autocast`` to bfloat16 on the model's device (matmuls and convolutions in bfloat16; the boxes come back in
-    float32), which is how its effect on the metrics is measured.
+    float32), which is how its effect on the metrics is measured. Measured on the shipped demo models (the first 50
+    frames of their validation set, CPU, 2026-12-25): 3D AP R40 Moderate Car / Pedestrian / Cyclist −5.7 / −2.3 / −2.2
+    (POP-RCNN-V lite) and +0.2 / −3.8 / −3.8 (Voxel-RCNN lite) against float32: not free, so float32 stays the default.
     """
     if amp not in AMP_CHOICES:
         raise ValueError(f"amp must be one of {', '.join(AMP_CHOICES)}, got {amp!r}")
