@@ -142,12 +142,16 @@ def ship_finetuned(means: dict[str, dict[str, float]]) -> bool:
 
 def finetune(ckpt: Path, preset: str, work: Path, iters: int, lr: float) -> Path:
     """``ckpt`` fine-tuned on ``WORK/sim_measured`` (resumable, kept in ``WORK/run_<preset>_measured``), exported as
-    ``WORK/export/<preset>_<ckpt stem>_ft_measured.safetensors`` (+ ``.json``)."""
+    ``WORK/export/<ckpt stem>_ft_measured.safetensors`` (+ ``.json``). A run folder that started from other weights
+    (its ``init_from.json``) is an error, not a result."""
     from detector.checkpoint import read_checkpoint_config
     from detector.train.loop import TrainConfig, train
 
     run = work / f"run_{preset}_measured"
     export = work / "export" / f"{ckpt.stem}_ft_measured.safetensors"
+    record = run / "init_from.json"
+    if record.is_file() and json.loads(record.read_text())["sha256"] != sha256(ckpt):
+        raise SystemExit(f"model_card: {run} was fine-tuned from other weights than {ckpt} (move it away to redo it)")
     if not export.is_file():
         if not (run / "model.safetensors").is_file():
             resume = (run / "state.pt").is_file()

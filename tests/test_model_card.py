@@ -151,6 +151,13 @@ def test_model_card_from_two_runs(tmp_path: Path, capsys: pytest.CaptureFixture[
         assert all(torch.equal(v, expect[k]) for k, v in shipped.items())
         other = "before fine-tuning" if ship else "fine-tuned on kitti_measured"
         assert f"| {title}, {other} (not shipped) |" in textm
+    # a fine-tuning run folder that started from other weights is refused, not reused
+    record = work / "run_voxel_rcnn_lite_measured" / "init_from.json"
+    kept = record.read_text()
+    record.write_text(kept.replace('"sha256": "', '"sha256": "0'))
+    with pytest.raises(SystemExit, match="fine-tuned from other weights"):
+        card.main(argv)
+    record.write_text(kept)
     # the real-scan report: before and after fine-tuning, beside the previous models (--previous)
     assert "lite (fine-tuned kitti_measured) |" in textm and "lite (before fine-tuning) |" in textm
     assert "lite (previous) |" in textm
