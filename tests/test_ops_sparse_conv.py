@@ -495,8 +495,8 @@ def test_sparse_sequential_dispatch():
 @pytest.mark.parametrize("kind", ["subm", "strided"])
 def test_autocast_bfloat16_runs_in_bfloat16_and_matches_dense(kind):
     """Under ``torch.autocast`` to bfloat16 (``workbench.evaluate --amp bf16``) the conv takes float32 features and
-    weights, computes in bfloat16 (its output is bfloat16, as ``nn.Conv3d``'s would be) and sums the kernel offsets
-    in float32: within bfloat16 precision of the float64 dense conv of the bfloat16-rounded inputs. Its backward
+    weights, computes in bfloat16 and sums the kernel offsets in float32, returned in float32 (for the BatchNorm
+    after it): within bfloat16 precision of the float64 dense conv of the bfloat16-rounded inputs. Its backward
     reaches the float32 parameters."""
     gen = torch.Generator().manual_seed(7)
     idx = random_sites(gen, 2, (9, 12, 10), 0.3)
@@ -504,7 +504,7 @@ def test_autocast_bfloat16_runs_in_bfloat16_and_matches_dense(kind):
     conv = SubMConv3d(16, 24, 3, bias=True) if kind == "subm" else SparseConv3d(16, 24, 3, stride=2, padding=1)
     with torch.autocast("cpu", dtype=torch.bfloat16):
         y = conv(x)
-    assert y.features.dtype == torch.bfloat16
+    assert y.features.dtype == torch.float32
     y.features.float().square().sum().backward()
     assert conv.weight.grad is not None and conv.weight.grad.dtype == torch.float32
     assert torch.isfinite(conv.weight.grad).all() and conv.weight.grad.abs().sum() > 0
@@ -514,3 +514,30 @@ def test_autocast_bfloat16_runs_in_bfloat16_and_matches_dense(kind):
     with single_thread():
         ref = sample_at(dense_conv(conv, x64.dense(), w64, b64), y.indices)
     assert 0 < rel_err(y.features.double(), ref) <= 1e-2
+
+
+def test_autocast_conv_then_batchnorm_keeps_a_signal_on_a_large_mean():
+    """A conv output whose channels sit on a large mean (as in the backbone) keeps its spread through the BatchNorm
+    under bfloat16 autocast: the conv's float32 sum reaches the normalisation unrounded. Rounded to bfloat16 first,
+    the same output loses most of the signal (the error this guards against: 5.7 points of Car 3D AP on the demo
+    models under ``--amp bf16``)."""
+    gen = torch.Generator().manual_seed(3)
+    idx = random_sites(gen, 1, (8, 10, 10), 0.3)
+    x = SparseTensor(torch.randn(idx.shape[0], 8, generator=gen), idx, (8, 10, 10), 1)
+    conv = SubMConv3d(8, 8, 3, bias=True)
+    with torch.no_grad():
+        conv.bias.fill_(200.0)  # every channel's output sits near 200, its spread near 1
+    bn = torch.nn.BatchNorm1d(8).eval()
+    with torch.no_grad():
+        y = conv(x).features
+        bn.running_mean.copy_(y.mean(0))
+        bn.running_var.copy_(y.var(0))
+        ref = bn(y)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            got = bn(conv(x).features).float()
+        rounded = bn(y.bfloat16().float())
+
+    def err(a: torch.Tensor) -> float:
+        return float((a - ref).abs().mean() / ref.abs().mean())
+
+    assert err(got) < 0.05 < 0.2 < err(rounded), (err(got), err(rounded))

@@ -154,8 +154,10 @@ def detector_predictor(
     when ``trace``), e.g. to keep the DADCS numbers of every line. ``amp="bf16"`` runs the detector under
     ``torch.autocast`` to bfloat16 on the model's device (matmuls and convolutions in bfloat16; the boxes come back in
     float32), which is how its effect on the metrics is measured. Measured on the shipped demo models (the first 50
-    frames of their validation set, CPU, 2026-12-25): 3D AP R40 Moderate Car / Pedestrian / Cyclist −5.7 / −2.3 / −2.2
-    (POP-RCNN-V lite) and +0.2 / −3.8 / −3.8 (Voxel-RCNN lite) against float32: not free, so float32 stays the default.
+    frames of their validation set, CPU, 2026-12-25), 3D AP R40 Moderate Car / Pedestrian / Cyclist against float32:
+    −0.3 / +2.6 / +4.3 (POP-RCNN-V lite) and −0.1 / −1.4 / −0.4 (Voxel-RCNN lite; Cyclist has few boxes in 50
+    frames); −5.7 / −2.3 / −2.2 and +0.2 / −3.8 / −3.8 before the sparse convs kept their float32 sums for the
+    BatchNorm after them (:func:`detector.ops.sparse_conv.apply_rulebook`).
     """
     if amp not in AMP_CHOICES:
         raise ValueError(f"amp must be one of {', '.join(AMP_CHOICES)}, got {amp!r}")

@@ -456,7 +456,10 @@ def _groups(rb: Rulebook, width: int) -> list[tuple[int, int, list[tuple[int, in
 
 def _forward_impl(features: torch.Tensor, weight: torch.Tensor, rb: Rulebook) -> torch.Tensor:
     """The gather-matmul-scatter. In a 16-bit dtype (autocast) the matmuls run in it and the sum over the kernel
-    offsets in float32 (one rounding at the end, as a dense convolution's kernel accumulates)."""
+    offsets in float32, and the sum is returned in float32: the BatchNorm that follows every conv of the backbone
+    subtracts a per-channel mean that is large against the spread, and a bfloat16 rounding before it cancels most of
+    the signal (measured on the demo models under ``--amp bf16``: 5.7 points of Car 3D AP Moderate lost with a
+    bfloat16 output, none with this). The next conv casts the normalised features back to the autocast dtype."""
     cin, cout = weight.shape[1], weight.shape[2]
     center = rb.center
     low = features.dtype in (torch.bfloat16, torch.float16)
@@ -472,7 +475,7 @@ def _forward_impl(features: torch.Tensor, weight: torch.Tensor, rb: Rulebook) ->
         for k, s, e in segs:
             torch.mm(gathered[s - g0 : e - g0], weight[k], out=partial[s - g0 : e - g0])
         out.index_add_(0, rb.out_idx[g0:g1], partial.float() if low else partial)
-    return out.to(features.dtype) if low else out
+    return out
 
 
 class _SparseConvFunction(torch.autograd.Function):
@@ -494,7 +497,7 @@ class _SparseConvFunction(torch.autograd.Function):
         features, weight = ctx.saved_tensors
         rb: Rulebook = ctx.rb
         need_x, need_w, need_b = ctx.needs_input_grad[:3]
-        grad_out = grad_out.contiguous()
+        grad_out = grad_out.to(features.dtype).contiguous()  # float32 from a 16-bit forward's float32 output
         cin = features.shape[1]
         cout = weight.shape[2]
         center = rb.center
