@@ -508,9 +508,11 @@ def test_autocast_bfloat16_runs_in_bfloat16_and_matches_dense(kind):
     y.features.float().square().sum().backward()
     assert conv.weight.grad is not None and conv.weight.grad.dtype == torch.float32
     assert torch.isfinite(conv.weight.grad).all() and conv.weight.grad.abs().sum() > 0
+    if conv.bias is not None:
+        assert conv.bias.grad.dtype == torch.float32 and conv.bias.grad.abs().sum() > 0
     x64 = SparseTensor(x.features.bfloat16().double(), idx, x.spatial_shape, 2)
     w64 = conv.weight.detach().bfloat16().double()
-    b64 = None if conv.bias is None else conv.bias.detach().bfloat16().double()
+    b64 = None if conv.bias is None else conv.bias.detach().double()  # the bias is added in float32
     with single_thread():
         ref = sample_at(dense_conv(conv, x64.dense(), w64, b64), y.indices)
     assert 0 < rel_err(y.features.double(), ref) <= 1e-2
@@ -541,3 +543,17 @@ def test_autocast_conv_then_batchnorm_keeps_a_signal_on_a_large_mean():
         return float((a - ref).abs().mean() / ref.abs().mean())
 
     assert err(got) < 0.05 < 0.2 < err(rounded), (err(got), err(rounded))
+
+
+def test_a_conv_converted_to_bfloat16_keeps_its_dtype():
+    """Outside autocast, a conv converted with ``.bfloat16()`` takes and returns bfloat16 (only autocast hands its
+    float32 sum on), and its gradients are bfloat16 like its parameters."""
+    gen = torch.Generator().manual_seed(1)
+    idx = random_sites(gen, 1, (6, 8, 8), 0.3)
+    conv = SubMConv3d(4, 8, 3, bias=True).bfloat16()
+    x = SparseTensor(torch.randn(idx.shape[0], 4, generator=gen).bfloat16().requires_grad_(), idx, (6, 8, 8), 1)
+    y = conv(x)
+    assert y.features.dtype == torch.bfloat16
+    y.features.float().square().sum().backward()
+    assert conv.weight.grad.dtype == conv.bias.grad.dtype == x.features.grad.dtype == torch.bfloat16
+    assert conv.weight.grad.abs().sum() > 0

@@ -459,7 +459,7 @@ def _forward_impl(features: torch.Tensor, weight: torch.Tensor, rb: Rulebook) ->
     offsets in float32, and the sum is returned in float32: the BatchNorm that follows every conv of the backbone
     subtracts a per-channel mean that is large against the spread, and a bfloat16 rounding before it cancels most of
     the signal (measured on the demo models under ``--amp bf16``: 5.7 points of Car 3D AP Moderate lost with a
-    bfloat16 output, none with this). The next conv casts the normalised features back to the autocast dtype."""
+    bfloat16 output, 0.3 with this). The next conv casts the normalised features back to the autocast dtype."""
     cin, cout = weight.shape[1], weight.shape[2]
     center = rb.center
     low = features.dtype in (torch.bfloat16, torch.float16)
@@ -497,13 +497,12 @@ class _SparseConvFunction(torch.autograd.Function):
         features, weight = ctx.saved_tensors
         rb: Rulebook = ctx.rb
         need_x, need_w, need_b = ctx.needs_input_grad[:3]
+        grad_b = grad_out.sum(dim=0) if need_b and ctx.has_bias else None  # in the bias's (float32) dtype
         grad_out = grad_out.to(features.dtype).contiguous()  # float32 from a 16-bit forward's float32 output
         cin = features.shape[1]
         cout = weight.shape[2]
         center = rb.center
-        grad_x = grad_w = grad_b = None
-        if need_b and ctx.has_bias:
-            grad_b = grad_out.sum(dim=0)
+        grad_x = grad_w = None
         if need_w:
             grad_w = torch.zeros_like(weight)
             if center is not None:
@@ -548,12 +547,15 @@ def apply_rulebook(
     if features.shape[1] != w.shape[1]:
         raise ValueError(f"features have {features.shape[1]} channels, weight expects {w.shape[1]}")
     dev = features.device.type
-    if torch.is_autocast_enabled(dev):  # the gather-matmul-scatter runs in the autocast dtype, as nn.Conv3d would
+    amp = torch.is_autocast_enabled(dev)
+    if amp:  # the matmuls run in the autocast dtype, the sum and the bias in float32
         dt = torch.get_autocast_dtype(dev)
-        features, w, bias = features.to(dt), w.to(dt), None if bias is None else bias.to(dt)
+        features, w = features.to(dt), w.to(dt)
     elif features.dtype != w.dtype:
         raise TypeError(f"features are {features.dtype} but weight is {w.dtype}")
-    return _SparseConvFunction.apply(features.contiguous(), w.contiguous(), bias, rulebook)
+    out = _SparseConvFunction.apply(features.contiguous(), w.contiguous(), bias, rulebook)
+    # under autocast the float32 sum goes on to the BatchNorm; a model converted to a 16-bit dtype keeps its dtype
+    return out if amp else out.to(features.dtype)
 
 
 # ----------------------------------------------------------------------------------------------------------------
