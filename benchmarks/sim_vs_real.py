@@ -6,16 +6,17 @@
 Compares per-scan statistics of ``--frames`` simulated frames of each preset (mean and standard deviation; default
 ``kitti``, the nominal HDL-64E the demo models were trained on, and ``kitti_measured``, the HDL-64E fitted to the real
 scans, :func:`detector.data.sim.sensor.hdl64e_kitti`) with the real KITTI scans (default: every ``.bin`` in
-``../shared/data/kitti/training/velodyne``; skipped, visibly, when there are none; ``--real`` takes files and
-folders): points per scan (target: within +-25 % of the real mean), points within +-45 deg in front, lasers, ground
-height, elevation range, intensity, fraction of points beyond 50 m and the farthest point (:func:`scan_stats`), then
-the gaps the issue names (:func:`gap_stats`): the sensor's height and tilt over the fitted ground, ground roughness,
-roadside clutter in the camera's view by height and range, intensity and its share of zeros by range on the ground
-and off it, single-firing dropouts, missing azimuth bins and the hood's shadow ahead. The last column says which
-preset is closer to the real mean. It then fits the exponent of the mean number of points in a Car's box against its
-distance on ``--cars`` labelled cars of street frames of the first preset (expected between -2.5 and -1.5, 1/r^2
-being -2) and saves a figure (BEV of a real and a simulated scan, intensity by range, elevation and range histograms,
-points per car against distance) to ``--out``.
+``../shared/data/kitti/training/velodyne``; skipped, visibly, when there are none; ``--real`` takes files and folders):
+points per scan (target: within +-25 % of the real mean), points within +-45 deg in front, lasers, ground height,
+elevation range, intensity, fraction of points beyond 50 m and the farthest point (:func:`scan_stats`), then the gaps
+the issue names (:func:`gap_stats`): the sensor's height and tilt over the fitted ground, ground roughness, roadside
+clutter in the camera's view by height and range and how far its points lie off the plane of their neighbours
+(vegetation gives a volume of points, hard surfaces a sheet), intensity and its share of zeros by range on the ground
+and off it, single-firing dropouts, missing azimuth bins and the hood's shadow ahead. The last column says which preset
+is closer to the real mean. It then fits the exponent of the mean number of points in a Car's box against its distance
+on ``--cars`` labelled cars of street frames of the first preset (expected between -2.5 and -1.5, 1/r^2 being -2) and
+saves a figure (BEV of a real and a simulated scan, intensity by range, elevation and range histograms, points per car
+against distance) to ``--out``.
 
 The figure shows a real scan, so it inherits the KITTI licence (CC BY-NC-SA 3.0): it is written outside ``assets/``.
 """
@@ -123,6 +124,10 @@ def gap_stats(points: np.ndarray, boxes: np.ndarray | None = None) -> dict[str, 
       tell from objects;
     * ``intensity_{ground,off}_r{lo}-{hi}`` and ``zero_share_{ground,off}_r{lo}-{hi}``: mean intensity and share of
       exact zeros by range, on the ground (within 0.15 m of the plane) and off it (0.3 m or more above);
+    * ``clutter_surface_cm_r8-25`` and ``clutter_surface_p75_cm_r8-25``: median and 75th percentile of how far the
+      unlabelled points 0.3 m or more above the plane at 8-25 m in view lie off the plane through their 8 nearest
+      neighbours (:func:`surface_offsets`): 1-2 cm on hard surfaces (range noise), more where a beam enters
+      vegetation (bushes and crowns give a volume of points, a meshed shell does not);
     * ``single_dropout_share``: share of consecutive firings of a laser within 25 m in view with exactly one firing
       missing between them (isolated dropouts);
     * ``empty_bin_share``: share of 0.5 deg azimuth bins in view with no point, on the lasers whose points in view lie
@@ -152,6 +157,12 @@ def gap_stats(points: np.ndarray, boxes: np.ndarray | None = None) -> dict[str, 
         for rlo, rhi in RANGE_BANDS:
             m = fov & unlabelled & (h >= lo) & (h < hi) & (r >= rlo) & (r < rhi)
             out[f"clutter_h{lo:g}-{hi:g}_r{rlo:g}-{rhi:g}"] = float(m.sum())
+    near = fov & (r > 6) & (r < 27)  # the neighbourhoods of the points at 8-25 m
+    off = surface_offsets(points[near, :3])
+    m = (unlabelled & (h >= 0.3) & (r >= 8) & (r < 25))[near]
+    ok = m.sum() >= 20
+    out["clutter_surface_cm_r8-25"] = float(100 * np.median(off[m])) if ok else math.nan
+    out["clutter_surface_p75_cm_r8-25"] = float(100 * np.percentile(off[m], 75)) if ok else math.nan
     for kind, sel in (("ground", np.abs(h) < 0.15), ("off", h >= 0.3)):
         for rlo, rhi in INTENSITY_BANDS:
             m = fov & sel & (r >= rlo) & (r < rhi)
@@ -224,6 +235,20 @@ def real_boxes(scan: Path) -> np.ndarray | None:
     if not (label.is_file() and calib.is_file()):
         return None
     return labels_to_lidar(read_label(label), read_calib(calib), where=str(label)).boxes
+
+
+def surface_offsets(xyz: np.ndarray, k: int = 8) -> np.ndarray:
+    """(N,) distance of each point from the least-squares plane through it and its ``k`` nearest neighbours (the
+    plane's RMS residual: the smallest singular value of the centred neighbourhood over sqrt(k + 1))."""
+    p = torch.as_tensor(np.asarray(xyz, np.float32))
+    if len(p) <= k:
+        return np.full(len(p), np.nan)
+    out = []
+    for s in range(0, len(p), 2048):  # bounded (2048, N) distance blocks
+        nn = torch.cdist(p[s : s + 2048], p).topk(k + 1, largest=False).indices
+        q = p[nn] - p[nn].mean(dim=1, keepdim=True)
+        out.append(torch.linalg.svdvals(q)[:, -1] / (k + 1) ** 0.5)
+    return torch.cat(out).numpy()
 
 
 def compare(real: dict[str, list[float]], sims: dict[str, dict[str, list[float]]]) -> list[str]:

@@ -459,8 +459,8 @@ table lists the last snapshot alone for comparison.
         ft_text = f"""### Sim-to-real fine-tuning
 
 The simulator's `kitti_measured` preset is fitted to the real KITTI scans (`python benchmarks/sim_vs_real.py`: the
-sensor's intensity fade with range, 80 m range, 0.18° steps, the hood's shadow, a rising ground, unlabelled roadside
-clutter). The weights chosen above are fine-tuned on {n_m} frames of it (`python -m detector.data.sim --out
+sensor's intensity fade with range, 80 m range, 0.18° steps, the hood's shadow, returns from inside foliage, a rising
+ground, unlabelled roadside clutter). The weights chosen above are fine-tuned on {n_m} frames of it (`python -m detector.data.sim --out
 WORK/sim_measured --preset kitti_measured --frames {n_m} --seed {sim_seed(work / 'sim_measured')} --split-val 0`, GT database), both
 presets alike ({', '.join(f'{PRESETS[k]} {h:.2f} h' for k, h in ft_hours.items())} of compute; the fine-tuned models keep
 their run's BatchNorm moving averages, which by the end of it describe `kitti_measured` frames):

@@ -71,6 +71,8 @@ def test_ego_occluder_is_validated() -> None:
         hdl64e().with_(ego_occluder=((1.0, 0.0, -1.0, 1.0, -1.0, 0.0),))
     with pytest.raises(ValueError, match="intensity_fade_width"):
         hdl64e().with_(intensity_fade_width=-1.0)
+    with pytest.raises(ValueError, match="foliage_depth_m"):
+        hdl64e().with_(foliage_depth_m=-0.1)
 
 
 def test_intensity_fade_against_the_formula() -> None:
@@ -116,6 +118,47 @@ def test_measured_frames_follow_the_sensor(measured_frames: list) -> None:
         counts = [o["num_points_in_box"] for o in f.info["objects"]]
         idx = points_in_boxes(torch.from_numpy(f.points[:, :3].copy()), torch.from_numpy(f.boxes_lidar.copy()))
         assert np.array_equal(np.bincount(idx[idx >= 0].numpy(), minlength=len(counts)), counts)
+
+
+def test_foliage_returns_come_from_inside_the_foliage() -> None:
+    """With ``foliage_depth_m`` the foliage returns move out along their rays by an exponential draw of that mean; every
+    other return of the frame is the one without it, bit for bit."""
+    from dataclasses import replace
+
+    cfg = dataset_preset("kitti_measured")
+    assert cfg.sensor.foliage_depth_m == 0.25
+    shell = replace(cfg, sensor=cfg.sensor.with_(foliage_depth_m=0.0))
+    deep, flat = simulate_frame(cfg, 3, 0), simulate_frame(shell, 3, 0)
+    common, i_deep, i_flat = np.intersect1d(deep.scan.ray_index, flat.scan.ray_index, return_indices=True)
+    assert len(common) == len(flat.scan.ray_index)  # no return lost (all foliage lies well within 80 m)
+    leaf = flat.scan.material[i_flat] == Material.FOLIAGE
+    assert leaf.sum() > 500
+    a, b = deep.points[i_deep].astype(np.float64), flat.points[i_flat].astype(np.float64)
+    assert np.array_equal(a[~leaf], b[~leaf])
+    ra, rb = np.linalg.norm(a[leaf, :3], axis=1), np.linalg.norm(b[leaf, :3], axis=1)
+    np.testing.assert_allclose(a[leaf, :3] / ra[:, None], b[leaf, :3] / rb[:, None], atol=1e-5)  # same rays
+    extra = ra - rb
+    assert extra.min() > -1e-4
+    assert extra.mean() == pytest.approx(0.25, rel=0.1)
+    assert np.median(extra) == pytest.approx(0.25 * math.log(2), rel=0.1)  # an exponential's median
+
+
+def test_surface_offsets_against_a_brute_force_plane_fit() -> None:
+    gen = np.random.default_rng(4)
+    plane = np.c_[gen.uniform(0, 2, (300, 2)), np.zeros(300)]
+    blob = gen.normal(0, 0.2, (200, 3)) + np.array([5.0, 0.0, 0.0])
+    pts = np.concatenate([plane, blob]).astype(np.float32)
+    got = sim_vs_real.surface_offsets(pts)
+    d = ((pts[:, None, :].astype(np.float64) - pts[None, :, :]) ** 2).sum(-1)
+    want = []
+    for i in range(len(pts)):
+        q = pts[np.argsort(d[i], kind="stable")[:9]].astype(np.float64)
+        q -= q.mean(0)
+        normal = np.linalg.eigh(q.T @ q)[1][:, 0]  # the least-squares plane's normal
+        want.append(np.sqrt(np.mean((q @ normal) ** 2)))
+    np.testing.assert_allclose(got, want, atol=2e-5)
+    assert got[:300].max() < 1e-5 and np.median(got[300:]) > 0.02  # a plane is flat, a volume of points is not
+    assert np.isnan(sim_vs_real.surface_offsets(pts[:5])).all()
 
 
 def test_slope_bias_tilts_the_ground() -> None:

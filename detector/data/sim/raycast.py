@@ -165,6 +165,10 @@ class RayCaster:
         cos_inc = np.abs(dirs[:, 0] * normals[:, 0] + dirs[:, 1] * normals[:, 1] + dirs[:, 2] * normals[:, 2])
         ring = _ring_of_ray(sensor)
         keep, measured, inten = simulate_returns(t, cos_inc, refl, sensor, rng, ring, MATERIAL_DROPOUT[glassy])
+        if sensor.foliage_depth_m > 0:  # returns from inside bushes and crowns (no draw otherwise: bit-identical)
+            leaf = np.nonzero(keep & hit & (mat == Material.FOLIAGE))[0]
+            measured[leaf] += rng.exponential(sensor.foliage_depth_m, leaf.size)
+            keep[leaf] &= measured[leaf] <= sensor.max_range_m
         k = np.nonzero(keep & hit)[0]
         pts = np.empty((k.shape[0], 4), np.float32)
         pts[:, :3] = np.take(dirs, k, axis=0) * measured[k, None]  # np.take: much faster than fancy indexing

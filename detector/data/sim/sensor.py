@@ -41,6 +41,7 @@ from dataclasses import dataclass, fields, replace
 import numpy as np
 
 __all__ = [
+    "FOLIAGE_DEPTH_M",
     "SENSOR_PRESETS",
     "SensorConfig",
     "blocked_rays",
@@ -96,6 +97,10 @@ class SensorConfig:
     """``> 0``: the intensity is multiplied by ``clip((ln(P / P50) - intensity_fade_margin) / intensity_fade_width,
     0, 1)``, so weak returns (far, dark or grazing) read dim and then 0, as in real KITTI scans, where most points
     beyond 50 m and most of the ground beyond 30 m read 0 (``benchmarks/sim_vs_real.py``); 0 turns the fade off."""
+    foliage_depth_m: float = 0.0
+    """``> 0``: a return from foliage comes from this far (mean of an exponential draw, metres) behind the foliage
+    mesh's surface, as the beam passes leaves before enough light comes back: real bushes and crowns give a volume of
+    points, not a shell (``clutter_surface_cm_r8-25`` of ``benchmarks/sim_vs_real.py``); 0 turns it off."""
     ego_occluder: tuple[tuple[float, float, float, float, float, float], ...] = ()
     """Boxes ``(x_min, x_max, y_min, y_max, z_min, z_max)`` (LiDAR frame) of the vehicle's own body that block the
     sensor's rays (KITTI: windscreen and hood hide the lowest beams ahead); rays that cross one return nothing."""
@@ -113,6 +118,8 @@ class SensorConfig:
             raise ValueError("dropout_prob must be in [0, 1)")
         if self.mount_height_m <= 0:
             raise ValueError("mount_height_m must be positive")
+        if self.foliage_depth_m < 0:
+            raise ValueError("foliage_depth_m must be >= 0 (0: returns from the foliage surface)")
         if self.intensity_fade_width < 0:
             raise ValueError("intensity_fade_width must be >= 0 (0: no fade)")
         for b in self.ego_occluder:
@@ -161,6 +168,11 @@ def hdl64e() -> SensorConfig:
 INTENSITY_FADE = (1.75, 1.0)
 """``(intensity_fade_margin, intensity_fade_width)`` of :func:`hdl64e_kitti`, fitted to the real scans' intensity and
 share of zeros by range, on the ground and off it (``benchmarks/sim_vs_real.py``)."""
+FOLIAGE_DEPTH_M = 0.25
+"""``foliage_depth_m`` of :func:`hdl64e_kitti`: simulated foliage at 8-25 m in view then lies a median 5.3 cm off the
+plane of its 8 neighbours (returns from the mesh's surface: 1.9 cm), in the range of the real scans' vegetation near
+the road (unlabelled points 0.3 m or more above the ground: medians 2.2-4.8 cm by height band in the two scans with
+vegetation, 45-70 % of them more than 2.5 cm off; hard surfaces 0.8-1.1 cm in sim and real)."""
 HOOD_BOXES = ((0.3, 2.61, -0.72, 0.72, -1.73, -1.0),)
 """The KITTI car's windscreen and hood as seen from its LiDAR: ``ego_occluder`` of :func:`hdl64e_kitti` (fitted)."""
 
@@ -174,7 +186,8 @@ def hdl64e_kitti() -> SensorConfig:
     (``intensity_fade_margin`` / ``intensity_fade_width``) fitted to the real mean intensity and share of zeros by
     range (real: 54 % zeros off the ground at 40-50 m, 79 % at 50-70 m; the nominal sensor: 7 %); and the hood
     ahead (``ego_occluder``, fitted), which the seven lowest lasers do not see past: nothing within +-10 deg
-    (laser 57) to +-20 deg (laser 63) of straight ahead.
+    (laser 57) to +-20 deg (laser 63) of straight ahead; and returns from inside foliage (``foliage_depth_m``,
+    :data:`FOLIAGE_DEPTH_M`).
 
     The nominal elevations stay: beyond 30 m the real lasers lie 0.1-0.3 deg above them; nearer, their apparent
     elevation (seen from the LiDAR origin) rises by up to 1.2 deg at 10 m, as the lasers sit some 0.27 m above the
@@ -189,6 +202,7 @@ def hdl64e_kitti() -> SensorConfig:
         intensity_fade_margin=INTENSITY_FADE[0],
         intensity_fade_width=INTENSITY_FADE[1],
         ego_occluder=HOOD_BOXES,
+        foliage_depth_m=FOLIAGE_DEPTH_M,
     )
 
 
