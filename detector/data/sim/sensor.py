@@ -172,7 +172,7 @@ FOLIAGE_DEPTH_M = 0.25
 """``foliage_depth_m`` of :func:`hdl64e_kitti`: simulated foliage at 8-25 m in view then lies a median 5.3 cm off the
 plane of its 8 neighbours (returns from the mesh's surface: 1.9 cm), in the range of the real scans' vegetation near
 the road (unlabelled points 0.3 m or more above the ground: medians 2.2-4.8 cm by height band in the two scans with
-vegetation, 45-70 % of them more than 2.5 cm off; hard surfaces 0.8-1.1 cm in sim and real)."""
+vegetation, 45-70 % of them more than 2.5 cm off; hard surfaces 0.8-1.3 cm in sim, 0.8-1.1 cm in real)."""
 HOOD_BOXES = ((0.3, 2.61, -0.72, 0.72, -1.73, -1.0),)
 """The KITTI car's windscreen and hood as seen from its LiDAR: ``ego_occluder`` of :func:`hdl64e_kitti` (fitted)."""
 
