@@ -128,11 +128,14 @@ def test_foliage_returns_come_from_inside_the_foliage() -> None:
     cfg = dataset_preset("kitti_measured")
     assert cfg.sensor.foliage_depth_m == 0.25
     shell = replace(cfg, sensor=cfg.sensor.with_(foliage_depth_m=0.0))
-    deep, flat = simulate_frame(cfg, 3, 0), simulate_frame(shell, 3, 0)
+    deep, flat = simulate_frame(cfg, 3, 3), simulate_frame(shell, 3, 3)  # a frame with 4,000 foliage returns
     common, i_deep, i_flat = np.intersect1d(deep.scan.ray_index, flat.scan.ray_index, return_indices=True)
-    assert len(common) == len(flat.scan.ray_index)  # no return lost (all foliage lies well within 80 m)
+    assert len(common) == len(deep.scan.ray_index)  # no return gained
+    lost = np.setdiff1d(np.arange(len(flat.scan.ray_index)), i_flat)  # only foliage pushed past the 80 m range
+    assert np.all(flat.scan.material[lost] == Material.FOLIAGE)
+    assert np.all(np.linalg.norm(flat.points[lost, :3], axis=1) > cfg.sensor.max_range_m - 5)
     leaf = flat.scan.material[i_flat] == Material.FOLIAGE
-    assert leaf.sum() > 500
+    assert leaf.sum() > 2000
     a, b = deep.points[i_deep].astype(np.float64), flat.points[i_flat].astype(np.float64)
     assert np.array_equal(a[~leaf], b[~leaf])
     ra, rb = np.linalg.norm(a[leaf, :3], axis=1), np.linalg.norm(b[leaf, :3], axis=1)
