@@ -8,7 +8,8 @@ operators of one iteration per preset.
 ``--baseline REV`` measures the code of git revision REV side by side with the working tree in the same run: the
 same frames, seeds and measuring code, alternating ``--rounds`` times between the two (a worker process per round and
 tree, REV checked out in a temporary worktree), and reports the ratio of the iteration times (median and range over
-the rounds) and the largest relative difference of the losses of the first, fixed batch.
+the rounds, and the ratio of each tree's fastest round: on a shared VM whose speed swings by a quarter between
+minutes, noise only adds time) and the largest relative difference of the losses of the first, fixed batch.
 
 The camera-FOV crop is set explicitly (``--fov off``, the default: whole frames, as the step was measured before the
 KITTI presets turned the crop on), so both trees do the same work whatever their presets say.
@@ -128,9 +129,13 @@ def _compare(args: argparse.Namespace, data: Path, tmp: Path) -> None:
             med = statistics.median(ratios[n])
             old_l, cur_l = runs["baseline"][0][n]["losses"], runs["current"][0][n]["losses"]
             diff = max(abs(cur_l[k] - old_l[k]) / max(abs(old_l[k]), 1e-6) for k in old_l)  # type: ignore[index]
+            # a busy or throttled VM only ever adds time: the fastest round of each tree is its least disturbed one
+            fastest = {k: min(r[n]["times"]["iteration"] for r in v) for k, v in runs.items()}  # type: ignore[index]
+            best = fastest["current"] / fastest["baseline"]
             print(
-                f"{n}: iteration time / baseline = {med:.2f} (range {lo:.2f}-{hi:.2f} over {args.rounds} rounds); "
-                f"largest relative loss difference on the fixed batch {diff:.1e}"
+                f"{n}: iteration time / baseline = {med:.2f} (range {lo:.2f}-{hi:.2f} over {args.rounds} rounds; "
+                f"fastest round / fastest round {best:.2f}); largest relative loss difference on the fixed batch "
+                f"{diff:.1e}"
             )
     finally:
         subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(base)], check=False)
