@@ -22,6 +22,7 @@ from detector.boxes import count_points_in_boxes, iou_3d
 from detector.checkpoint import load_checkpoint, save_checkpoint
 from detector.cli import UsageError
 from detector.config import PRESETS, AnchorConfig, NmsConfig, RoiHeadConfig, RpnConfig, preset
+from detector.data.io import DataError
 from detector.data.kitti import KittiDataset
 from detector.data.predictions import detections_to_kitti
 from detector.losses import sigmoid_focal_loss, smooth_l1
@@ -363,6 +364,43 @@ def test_resume_refuses_a_different_schedule_and_keeps_snapshots(tiny_data: Path
     last = load_checkpoint(tmp_path / "r" / "iter_000004.safetensors")
     final = load_checkpoint(tmp_path / "r" / "model.safetensors")
     assert all(torch.equal(p, q) for p, q in zip(last.state_dict().values(), final.state_dict().values(), strict=True))
+
+
+def test_resume_refuses_other_data_and_resumes_on_a_copy(
+    tiny_data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``data.json`` pins the data a run started on; a copy of it elsewhere (another machine) is the same data."""
+    cfg, tc, run = tiny_config(), _tc(4), tmp_path / "r"
+    train(cfg, tiny_data, run, tc, progress=False, stop_after=2)
+    record = json.loads((run / "data.json").read_text())
+    assert record["train_frames"] == 4 and record["data"] == str(tiny_data) and record["gt_database"] is None
+    copies = {k: tmp_path / k for k in ("copy", "label", "split", "points")}
+    for path in copies.values():
+        shutil.copytree(tiny_data, path)
+    label = copies["label"] / "training" / "label_2" / "000001.txt"
+    label.write_text(label.read_text().replace("Car", "Van", 1))  # one object's class
+    (copies["split"] / "ImageSets" / "train.txt").write_text("000000\n000001\n000002\n")  # a frame fewer
+    with open(copies["points"] / "training" / "velodyne" / "000003.bin", "ab") as f:
+        f.write(np.zeros(4, np.float32).tobytes())  # one point more
+    for k in ("label", "split", "points"):
+        with pytest.raises(UsageError, match="--resume on other data than the run started on"):
+            train(cfg, copies[k], run, tc, resume=True, progress=False)
+    # the same through the command line: one line, exit 2 (the check comes before the preset's weights are loaded)
+    argv = ["--data", str(copies["split"]), "--out", str(run), "--resume", "--iters", "4", "--lr", "0.01"]
+    assert train_main([*argv, "--checkpoint-every", "1", "--no-augment"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "4 train frames in" in err[0] and "now 3 in" in err[0], err
+    assert len(np.genfromtxt(run / "train_log.csv", delimiter=",", names=True)) == 2  # the run is untouched
+    train(cfg, copies["copy"], run, tc, resume=True, progress=False)
+    assert (run / "model.safetensors").is_file()
+    # a run folder from before data.json resumes unchecked, and gets one
+    train(cfg, tiny_data, tmp_path / "old", tc, progress=False, stop_after=2)
+    (tmp_path / "old" / "data.json").unlink()
+    train(cfg, copies["label"], tmp_path / "old", tc, resume=True, progress=False)
+    assert json.loads((tmp_path / "old" / "data.json").read_text())["data"] == str(copies["label"])
+    (tmp_path / "old" / "data.json").write_text("{")
+    with pytest.raises(DataError, match=r"not a data\.json of detector\.train"):
+        train(cfg, tiny_data, tmp_path / "old", tc, resume=True, progress=False)
 
 
 def test_train_cli_bad_arguments(tiny_data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -13,8 +13,11 @@ A run folder holds ``config.json`` (detector), ``train_config.json``, ``train_lo
 per iteration), ``last.safetensors`` + ``state.pt`` (resume point: optimizer, schedule, RNG states, iteration) and, at
 the end, ``model.safetensors`` (and ``iter_<N>.safetensors`` every ``--keep-every`` iterations). ``--resume``
 continues from ``state.pt`` — refusing options that differ from ``train_config.json``, other than how often to save
-or validate — and reproduces the uninterrupted run exactly for a fixed seed: a sample's augmentation is seeded by
-(seed, epoch, index), the epoch order by (seed, epoch), and the RNGs of dropout and RoI sampling are restored.
+or validate, and data that differ from ``data.json`` (a SHA-256 of the train split's frame ids, each frame's label and
+calibration files and point-file size, and the GT database's index; not of the folder's location, so a copy of the
+data on another machine resumes) — and reproduces the uninterrupted run exactly for a fixed seed: a sample's
+augmentation is seeded by (seed, epoch, index), the epoch order by (seed, epoch), and the RNGs of dropout and RoI
+sampling are restored.
 
 ``--init-from CHECKPOINT`` starts the run from trained weights instead of random ones (fine-tuning, OpenPCDet's
 ``--pretrained_model``): one of ours (``.safetensors``) or an OpenPCDet checkpoint (``.pth``; its model yaml beside it
@@ -238,7 +241,7 @@ def train(
         raise DataError(f"{data}: not a KITTI dataset folder (the data folder does not exist)")
     if out.exists() and not out.is_dir():
         raise UsageError(f"{out}: the run folder exists and is not a folder")
-    db = None
+    db = db_path = None
     if tc.augment.gt_sampling:
         db_path = Path(gt_database) if gt_database else Path(data) / "gt_database"
         db = GtDatabase.load(db_path)
@@ -246,6 +249,7 @@ def train(
     if len(dataset) == 0:
         raise DataError(f"{data}: the train split has no frames")
     dataset.check_frames(progress=progress and dist.main)
+    data_record = _data_record(dataset, db_path)
     per_epoch = iters_per_epoch(len(dataset), tc, dist.world)
     total = tc.iters if tc.iters is not None else tc.epochs * per_epoch
 
@@ -264,6 +268,7 @@ def train(
         if not state_path.is_file():
             raise UsageError(f"{out}: nothing to resume (no state.pt)")
         _check_resume_config(out, tc)
+        _check_resume_data(out, data_record)
         state = _load_state(state_path)
         loaded = load_checkpoint(out / "last.safetensors", config=cfg)
         model.load_state_dict(loaded.state_dict())
@@ -281,6 +286,9 @@ def train(
             if init_record is not None:
                 with atomic_write(out / "init_from.json", "w") as f:
                     json.dump(init_record, f, indent=2)
+        if dist.main and not (out / "data.json").is_file():  # (a run folder from before data.json gets one now)
+            with atomic_write(out / "data.json", "w") as f:
+                json.dump(data_record, f, indent=2)
         net: nn.Module = model
         if dist.world > 1:
             net = nn.parallel.DistributedDataParallel(
@@ -475,6 +483,45 @@ def _check_resume_config(out: Path, tc: TrainConfig) -> None:
                 f"{out}: --resume with {key}={json.dumps(now[key])}, but the run was started with "
                 f"{key}={json.dumps(stored[key])} (pass the same options, or start a new run folder)"
             )
+
+
+def _data_record(dataset: TrainDataset, db_path: Path | None) -> dict[str, object]:
+    """What a resumed run must find again (``data.json``): the train split's frame ids in order, each frame's label and
+    calibration bytes and point-file size, and the GT database's ``index.json`` — one SHA-256 over them — with the
+    folder and the frame count for the message. The location is not hashed: a copy of the data elsewhere resumes."""
+    h = hashlib.sha256()
+    ds = dataset.ds
+    for fid in ds.ids:
+        f = ds.files(fid)
+        h.update(f"{fid}\0{f.points.stat().st_size}\0".encode())
+        for path in (f.label, f.calib):
+            body = path.read_bytes() if path is not None else b""
+            h.update(f"{len(body) if path is not None else -1}\0".encode() + body)
+    index = None if db_path is None else db_path / "index.json"
+    h.update(b"\0gt_database\0" + (index.read_bytes() if index is not None and index.is_file() else b"-"))
+    db = None if db_path is None else str(db_path)
+    return {"data": str(ds.root), "train_frames": len(ds.ids), "gt_database": db, "sha256": h.hexdigest()}
+
+
+def _check_resume_data(out: Path, now: dict[str, object]) -> None:
+    """A resumed run must train on the data it started on: refuse other data than ``data.json`` records (a run folder
+    without one, from before it was written, is not checked)."""
+    path = out / "data.json"
+    if not path.is_file():
+        return
+    try:
+        stored = json.loads(path.read_text())
+        digest, frames, where = stored["sha256"], stored["train_frames"], stored["data"]
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError) as e:
+        raise DataError(
+            f"{path}: not a data.json of detector.train ({e}); restore it or start a new run folder"
+        ) from None
+    if digest != now["sha256"]:
+        raise UsageError(
+            f"{out}: --resume on other data than the run started on ({frames} train frames in {where}; now "
+            f"{now['train_frames']} in {now['data']}: the split, labels, calibration, point files or GT database "
+            "differ); pass the run's data, or start a new run folder"
+        )
 
 
 def _save_state(model: PopRcnn, opt, sched, gen: torch.Generator, it: int, out: Path, dist: Dist) -> None:
