@@ -39,6 +39,7 @@ __all__ = [
     "limit_period",
     "nms_bev",
     "points_in_boxes",
+    "ray_box_distances",
     "rotate_points_z",
 ]
 
@@ -673,3 +674,29 @@ def boxes_to_viser(boxes: Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     h = b[:, 6] / 2
     wxyz = torch.stack([torch.cos(h), torch.zeros_like(h), torch.zeros_like(h), torch.sin(h)], dim=1)
     return b[:, 0:3].numpy().astype(np.float32), b[:, 3:6].numpy().astype(np.float32), wxyz.numpy().astype(np.float32)
+
+
+def ray_box_distances(boxes: Tensor | np.ndarray, origin: Sequence[float], direction: Sequence[float]) -> np.ndarray:
+    """Where a ray ``origin + t · direction`` (t ≥ 0) first meets each box: ``t`` in units of ``direction``, 0 when
+    the origin lies inside, ``inf`` when it misses (the slab test in each box's frame). What a viewer needs to find
+    the box under a click from the click's ray.
+
+    Shape:
+        boxes (N, 7+) -> (N,) float64.
+    """
+    b = np.asarray(boxes.detach().cpu().numpy() if isinstance(boxes, Tensor) else boxes, np.float64)
+    if b.ndim != 2 or b.shape[1] < 7:
+        raise ValueError(f"boxes must have shape (N, 7+), got {tuple(b.shape)}")
+    o = np.asarray(origin, np.float64).reshape(3) - b[:, :3]
+    d = np.broadcast_to(np.asarray(direction, np.float64).reshape(3), o.shape)
+    c, s = np.cos(b[:, 6]), np.sin(b[:, 6])  # into the box frame: rotate by -heading about z
+    o = np.stack([c * o[:, 0] + s * o[:, 1], -s * o[:, 0] + c * o[:, 1], o[:, 2]], axis=1)
+    d = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]], axis=1)
+    half = b[:, 3:6] / 2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1, t2 = (-half - o) / d, (half - o) / d
+    parallel = d == 0  # inside the slab for every t, or never
+    t_lo = np.where(parallel, np.where(np.abs(o) <= half, -np.inf, np.inf), np.minimum(t1, t2))
+    t_hi = np.where(parallel, np.where(np.abs(o) <= half, np.inf, -np.inf), np.maximum(t1, t2))
+    near, far = t_lo.max(axis=1), t_hi.min(axis=1)
+    return np.where((near <= far) & (far >= 0), np.maximum(near, 0.0), np.inf)

@@ -442,6 +442,42 @@ def test_camera_lidar_round_trip_exact(shared_data) -> None:
         assert B.limit_period(-(ry + math.pi / 2) - boxes[:, 6]).abs().max() < 0.05
 
 
+def test_ray_box_distances_against_marching_along_the_ray() -> None:
+    """First hit of a ray against brute force: points every 1 mm along it, tested with :func:`points_in_boxes`."""
+    gen = torch.Generator().manual_seed(5)
+    boxes = torch.cat(
+        [torch.rand(6, 3, generator=gen) * 8 - 4, torch.rand(6, 3, generator=gen) * 2 + 0.5,
+         torch.rand(6, 1, generator=gen) * 6.3 - 3.15],
+        dim=1,
+    )  # fmt: skip
+    t = torch.arange(0, 12, 0.001, dtype=torch.float64)
+    hits = misses = 0
+    for _ in range(80):
+        origin = torch.rand(3, generator=gen, dtype=torch.float64) * 12 - 6
+        toward = boxes[int(torch.randint(len(boxes), (1,), generator=gen)), :3].double()  # near a box, or through it
+        aim = toward + torch.randn(3, generator=gen, dtype=torch.float64)
+        direction = torch.nn.functional.normalize(aim - origin, dim=0)
+        got = B.ray_box_distances(boxes, origin.tolist(), direction.tolist())
+        along = (origin + t[:, None] * direction).float()
+        for k in range(len(boxes)):
+            inside = (B.points_in_boxes(along, boxes[k : k + 1]) == 0).nonzero()
+            if len(inside) == 0:
+                assert got[k] == np.inf or got[k] > 11.99, (k, got[k])
+                misses += 1
+            else:
+                assert got[k] == pytest.approx(float(t[inside[0, 0]]), abs=2e-3), k
+                hits += 1
+    assert hits > 20 and misses > 20  # both cases are exercised
+    # from inside: 0; along an axis-parallel ray beside a face: a miss (no division by zero)
+    box = np.array([[0.0, 0.0, 0.0, 2.0, 2.0, 2.0, 0.0]])
+    assert B.ray_box_distances(box, (0.5, 0.2, 0.0), (0.0, 0.0, 1.0)).tolist() == [0.0]
+    assert B.ray_box_distances(box, (-5.0, 1.5, 0.0), (1.0, 0.0, 0.0)).tolist() == [np.inf]
+    assert B.ray_box_distances(box, (-5.0, 0.5, 0.0), (2.0, 0.0, 0.0)).tolist() == [2.0]  # in units of direction
+    assert B.ray_box_distances(box, (5.0, 0.0, 0.0), (1.0, 0.0, 0.0)).tolist() == [np.inf]  # behind the origin
+    with pytest.raises(ValueError, match="shape"):
+        B.ray_box_distances(np.zeros((2, 6)), (0, 0, 0), (1, 0, 0))
+
+
 def test_rerun_and_viser_converters_rotate_x_to_heading() -> None:
     boxes = torch.tensor([[1.0, 2.0, 3.0, 4.0, 2.0, 1.0, 0.7], [0, 0, 0, 1.0, 1.0, 1.0, -2.5]])
     centers, half, xyzw = B.boxes_to_rerun(boxes)

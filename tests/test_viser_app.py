@@ -112,10 +112,49 @@ def test_score_slider_and_class_filter(app: WorkbenchApp, view_frame: ViewFrame)
     assert len(app.visible_detections()) == len(scores)
 
 
+def _click(app: WorkbenchApp, origin: tuple, direction: tuple) -> None:
+    """What viser does with a browser's click in the 3D view (a ``ScenePointerMessage``): its scene-level click
+    callbacks get the click's ray."""
+    import viser
+
+    (entry,) = [e for e in app.server.scene._scene_pointer_cb if e.event_type == "click"]
+    event = viser.SceneClickEvent(None, 0, origin, direction, (0.5, 0.5), None)  # type: ignore[arg-type]
+    entry.callback(event)
+
+
 def test_click_selects_roi(app: WorkbenchApp, view_frame: ViewFrame) -> None:
-    box = app.layer_handles("detections")[1]
-    assert len(box._impl.click_cb) == 1  # the box is clickable (a browser click routes to this callback)
-    box._impl.click_cb[0].callback(None)  # what viser calls on a SceneNodeClickMessage for this box
+    from detector.boxes import ray_box_distances
+
+    det = view_frame.trace.detections
+    boxes = det.boxes.numpy().astype(np.float64)
+    down = (0.0, 0.0, -1.0)
+
+    def above(i: int) -> tuple[float, ...]:  # 30 m above box i's centre
+        return tuple(boxes[i, :3] + [0.0, 0.0, 30.0])
+
+    def top_under(i: int, among: np.ndarray) -> int | None:  # the first of ``among`` a ray straight down meets
+        t = np.where(among, ray_box_distances(boxes, above(i), down), np.inf)
+        return int(np.argmin(t)) if np.isfinite(t).any() else None
+
+    everything = np.ones(len(boxes), bool)
+    app.layer_boxes["tpfp"].value, app.layer_boxes["detections"].value = True, False  # a labelled frame's default
+    _click(app, (0.0, 0.0, 30.0), (1.0, 0.0, 0.0))  # into the sky: nothing selected
+    assert app.selected is None
+    app.layer_boxes["tpfp"].value = False  # neither layer drawn: a click on a hidden box selects nothing
+    _click(app, above(1), down)
+    assert app.selected is None
+    app.layer_boxes["tpfp"].value = True  # the TP / FP boxes are clickable as the class-coloured ones are
+    _click(app, above(1), down)
+    assert app.selected == top_under(1, everything) is not None
+    app.select_detection(None)
+    best = int(det.scores.argmax())
+    app.score_slider.value = round(float(det.scores[best]) - 1e-4, 4)  # only the best box drawn
+    other = next(i for i in range(len(boxes)) if top_under(i, everything) != best)
+    _click(app, above(other), down)
+    assert app.selected == top_under(other, np.arange(len(boxes)) == best)  # never a box filtered away
+    app.score_slider.value = 0.0
+    app.layer_boxes["tpfp"].value, app.layer_boxes["detections"].value = False, True
+    app.select_detection(1)
     assert app.selected == 1
     tr = view_frame.trace
     row = int(tr.detections.roi_index[1])

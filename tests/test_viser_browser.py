@@ -147,8 +147,8 @@ def test_score_slider_in_page_hides_boxes(browser_app) -> None:
 
 
 def test_click_on_box_selects_roi(browser_app) -> None:
-    """A real mouse click on the canvas, over the box: the browser raycasts it and sends viser's
-    ``SceneNodeClickMessage``, whose server-side ``on_click`` callback selects the RoI."""
+    """A real mouse click on the canvas, over the box: the browser sends the click's ray (viser's
+    ``ScenePointerMessage``), and the app's scene-level ``on_click`` callback picks the box and selects its RoI."""
     app, page = browser_app
     app.select_detection(None)
     det = app.frame.trace.detections

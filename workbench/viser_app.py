@@ -8,7 +8,7 @@ Scene tree (stable names, checked by the tests):
 ``/voxels``             non-empty voxel centres, coloured by points per voxel
 ``/sparse/{1x..8x}``    active sites of x_conv1..x_conv4 (PCA→RGB of their features)
 ``/proposals``          RPN proposals (grey line segments)
-``/detections/d{i}``    final boxes (wireframe, class colours, clickable: a click selects the box's RoI)
+``/detections/d{i}``    final boxes (wireframe, class colours)
 ``/gt``                 ground truth (thin grey line segments) when labels are known
 ``/tpfp``               detections matched (green) / unmatched (red) to the ground truth, thick
 ``/fn``                 missed ground truth (yellow), thick
@@ -26,8 +26,9 @@ What is drawn, and in which colours, comes from :class:`workbench.scene.FrameVie
 The app opens as the Rerun view does: dark theme (the colour table is made for a dark background: the missed-ground-
 truth yellow vanishes on white), the chase camera of :func:`workbench.viser_layers.chase_pose` on the first frame
 (every new client, and viser's "Reset View"), and for a labelled first frame each detection drawn once, in its
-TP / FP colour (the class-coloured boxes off; tick *detections (class colours)* to click boxes). Frames, model and
-labels come from :mod:`workbench.session`.
+TP / FP colour (the class-coloured boxes off). A click in the 3D view selects the detection box its ray meets first
+among those drawn, in either colouring (viser's scene-level ``on_click`` and :func:`detector.boxes.ray_box_distances`).
+Frames, model and labels come from :mod:`workbench.session`.
 
 GUI: one visibility checkbox per layer (labelled with its display name; sets ``handle.visible``), the frame's
 TP / FP / FN counts, a score-threshold slider and class dropdown that show/hide the detection boxes live, a frame
@@ -56,7 +57,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
-from detector.boxes import boxes_to_viser
+from detector.boxes import boxes_to_viser, ray_box_distances
 from detector.cli import UsageError
 from detector.stages import Trace
 from workbench.process import check_bindable, free_port, parse_host, url_host
@@ -90,7 +91,7 @@ __all__ = [
     "start_server",
 ]
 
-_CLICK_HINT = "Click a detection box (layer *detections (class colours)*) to select its RoI."
+_CLICK_HINT = "Click a detection box (class colours or TP / FP) to select its RoI."
 _FUSED_LIFT = np.float32([0, 0, 0.02])
 """POP-Fuse points sit this far above the grid points they share positions with, so both stay visible."""
 
@@ -195,6 +196,7 @@ class WorkbenchApp:
         server.gui.configure_theme(dark_mode=True)  # the colour table is made for a dark background
         server.scene.set_up_direction("+z")
         self._build_gui(title)
+        server.scene.on_click()(self._on_scene_click)  # clicks anywhere: picks the box under the click, if any
         self.show_frame(0)
         assert self.view is not None
         self.initial_pose = open_on(server, self.view, self.layer_boxes)
@@ -305,7 +307,6 @@ class WorkbenchApp:
                     wxyz=wxyz[i],
                     position=pos[i],
                 )
-                h.on_click(lambda _, i=i: self.select_detection(i))
                 self._layers["detections"].append(h)
                 self._det_handles.append(h)
         if view.gt is not None:
@@ -372,6 +373,27 @@ class WorkbenchApp:
             self.status_info.content = status_markdown(self.view, keep)
 
     # ------------------------------------------------------------------------------------------------------ RoI
+
+    def pick_detection(self, origin: Sequence[float], direction: Sequence[float]) -> int | None:
+        """The detection whose box the ray ``origin + t · direction`` meets first among the boxes drawn now (those the
+        score and class filters pass, while the class-coloured layer, or on a labelled frame the TP / FP layer, is
+        on), or None."""
+        with self._lock:
+            if self.view is None or len(self.view.detections) == 0:
+                return None
+            drawn = bool(self.layer_boxes["detections"].value) or (
+                bool(self.layer_boxes["tpfp"].value) and self.view.det_status is not None
+            )
+            if not drawn:
+                return None
+            t = ray_box_distances(self.view.detections.boxes, origin, direction)
+            t = np.where(self.detection_mask(), t, np.inf)
+            return int(np.argmin(t)) if np.isfinite(t).any() else None
+
+    def _on_scene_click(self, event: viser.SceneClickEvent) -> None:
+        index = self.pick_detection(event.ray_origin, event.ray_direction)
+        if index is not None:
+            self.select_detection(index)
 
     def select_detection(self, index: int | None) -> None:
         """Select detection ``index`` of the current frame (what a click on its box does); None clears the selection.
