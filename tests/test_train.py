@@ -729,6 +729,30 @@ def test_init_from_bad_inputs_exit_2(tiny_data: Path, tmp_path: Path, capsys: py
     assert not (tmp_path / "r").exists()
 
 
+def test_workbench_train_fine_tunes_a_demo_model_by_name(
+    tiny_data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from workbench.session import DEMO_MODELS
+
+    base = ["--data", str(tiny_data), "--no-gt-sampling", "--iters", "1", "--batch-size", "1"]
+    assert workbench_train([*base, "--out", str(tmp_path / "ft"), "--init-from", "voxel_rcnn_lite"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()  # the default preset is POP-RCNN-V lite: other tensors
+    assert len(err) == 1 and "does not fit --preset pop_rcnn_v_lite" in err[0], err
+    argv = [*base, "--out", str(tmp_path / "ft"), "--preset", "voxel_rcnn_lite", "--init-from", "voxel_rcnn_lite"]
+    assert workbench_train(argv) == 0
+    capsys.readouterr()  # its progress line
+    record = json.loads((tmp_path / "ft" / "init_from.json").read_text())
+    assert record["init_from"] == str(DEMO_MODELS["voxel_rcnn_lite"]) and record["source_config"] == "voxel_rcnn_lite"
+    for main, msg in (
+        (workbench_train, "no such checkpoint file, nor a model name (pop_rcnn_v_lite, voxel_rcnn_lite)"),
+        (train_main, "--init-from voxel_lite: no such checkpoint file"),  # the detector knows no demo models
+    ):
+        assert main([*base, "--out", str(tmp_path / "x"), "--init-from", "voxel_lite"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and msg in err[0], err
+    assert not (tmp_path / "x").exists()
+
+
 OPENPCDET_VOXEL_RCNN = Path(__file__).resolve().parents[2] / "shared" / "interop" / "openpcdet" / "voxel_rcnn_car"
 
 

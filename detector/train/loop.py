@@ -628,7 +628,11 @@ def build_parser(prog: str = PROG) -> ArgumentParser:
 
 
 def main(
-    argv: Sequence[str] | None = None, *, make_validation: ValidationFactory | None = None, prog: str = PROG
+    argv: Sequence[str] | None = None,
+    *,
+    make_validation: ValidationFactory | None = None,
+    prog: str = PROG,
+    named_checkpoints: Mapping[str, Path] | None = None,
 ) -> int:
     """Parse the train command line and train; returns the exit status.
 
@@ -637,6 +641,8 @@ def main(
         make_validation: builds the validation hook of ``--val-every`` (none here: ``--val-every`` > 0 is then a
             usage error pointing to ``python -m workbench.train``, which passes one).
         prog: the command's name in messages.
+        named_checkpoints: checkpoints ``--init-from`` also takes by name (``python -m workbench.train`` passes the
+            demo models), where no file of that name exists.
     """
     p = build_parser(prog)
     args = parse(p, argv)
@@ -680,6 +686,15 @@ def main(
         if args.epochs is not None:
             tc = replace(tc, epochs=args.epochs)
         validate = make_validation(args.data, tc) if make_validation is not None and tc.val_every else None
+        init_from = args.init_from
+        names = named_checkpoints or {}
+        if init_from is not None and not Path(init_from).is_file():
+            if init_from in names:
+                init_from = str(names[init_from])
+            elif names:
+                raise UsageError(
+                    f"--init-from {init_from}: no such checkpoint file, nor a model name ({', '.join(sorted(names))})"
+                )
         try:
             train(
                 cfg,
@@ -690,7 +705,7 @@ def main(
                 device=args.device,
                 gt_database=args.gt_database,
                 validate=validate,
-                init_from=args.init_from,
+                init_from=init_from,
                 init_openpcdet_cfg=args.openpcdet_cfg,
                 init_cfg_root=args.cfg_root,
             )
