@@ -66,6 +66,26 @@ def test_the_figure_draws_what_the_table_counts(shared_data: Path) -> None:
     assert all((r.scores >= real_scans.CONFIDENT).all() and r.image is not None for r in drawn)
 
 
+def test_figure_of_a_frame_without_camera_image_or_detections(tmp_path: Path) -> None:
+    from PIL import Image
+
+    from detector.data.calibration import Calibration
+
+    calib = Calibration.kitti_like()
+    gt = np.array([[15.0, 0.0, -0.9, 4.0, 1.7, 1.5, 0.0]])
+    empty = np.zeros((0, 7))
+    r = real_scans.FrameResult(
+        "x", None, calib, (1242, 375), np.array([[15.0, 0.0, -0.5, 0.1]]),
+        gt, np.array(["Car"]), np.array([False]), empty, np.array([]), np.array([]), np.array([], object),
+    )  # fmt: skip
+    out = tmp_path / "f.png"
+    real_scans.draw_figure({"m": [r]}, out)
+    with Image.open(out) as im:
+        px = np.asarray(im.convert("RGB"))
+    fn = np.array(real_scans.STATUS_COLORS["fn"])
+    assert (np.abs(px.astype(int) - fn).sum(axis=2) < 60).sum() > 50  # the missed label drawn in the FN yellow
+
+
 def test_dontcare_cover_is_the_share_of_the_detection_inside() -> None:
     det = np.array([[0, 0, 10, 10], [0, 0, 10, 10], [20, 20, 20, 30], [100, 100, 110, 110]], float)
     dc = np.array([[0, 0, 6, 10], [5, 0, 100, 100]], float)
