@@ -366,6 +366,35 @@ def test_resume_refuses_a_different_schedule_and_keeps_snapshots(tiny_data: Path
     assert all(torch.equal(p, q) for p, q in zip(last.state_dict().values(), final.state_dict().values(), strict=True))
 
 
+def test_resume_refuses_another_model_config(tiny_data: Path, tmp_path: Path) -> None:
+    """``config.json`` pins the model a run trains: another ``--set`` (even one that changes no weight shape, which
+    loading the checkpoint would not notice) is refused; a field the config gained since the run began takes its
+    default, as loading the run's checkpoints does."""
+    cfg, tc, run = tiny_config(), _tc(4), tmp_path / "r"
+    train(cfg, tiny_data, run, tc, progress=False, stop_after=2)
+    other = replace(cfg, pool=replace(cfg.pool, bev_map="height_compression"))
+    with pytest.raises(
+        UsageError,
+        match=r'pool\.bev_map="height_compression", but the run was started with pool\.bev_map="rpn_features"',
+    ):
+        train(other, tiny_data, run, tc, resume=True, progress=False)
+    wider = replace(
+        cfg, rpn=replace(cfg.rpn, nms_train=replace(cfg.rpn.nms_train, post_max=cfg.rpn.nms_train.post_max + 1))
+    )
+    with pytest.raises(UsageError, match=r"--resume with rpn\.nms_train\.post_max="):
+        train(wider, tiny_data, run, tc, resume=True, progress=False)
+    assert len(np.genfromtxt(run / "train_log.csv", delimiter=",", names=True)) == 2  # the run is untouched
+    stored = json.loads((run / "config.json").read_text())
+    del stored["pool"]["bev_map"]  # a run folder from before the field existed (it has its default)
+    (run / "config.json").write_text(json.dumps(stored))
+    train(cfg, tiny_data, run, tc, resume=True, progress=False)
+    assert len(np.genfromtxt(run / "train_log.csv", delimiter=",", names=True)) == 4
+    train(cfg, tiny_data, tmp_path / "bad", tc, progress=False, stop_after=2)
+    (tmp_path / "bad" / "config.json").write_text("[1]")
+    with pytest.raises(DataError, match=r"config\.json: not a model config of detector\.train"):
+        train(cfg, tiny_data, tmp_path / "bad", tc, resume=True, progress=False)
+
+
 def test_resume_refuses_other_data_and_resumes_on_a_copy(
     tiny_data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -13,9 +13,10 @@ A run folder holds ``config.json`` (detector), ``train_config.json``, ``train_lo
 per iteration), ``last.safetensors`` + ``state.pt`` (resume point: optimizer, schedule, RNG states, iteration) and, at
 the end, ``model.safetensors`` (and ``iter_<N>.safetensors`` every ``--keep-every`` iterations). ``--resume``
 continues from ``state.pt`` — refusing options that differ from ``train_config.json``, other than how often to save
-or validate, and data that differ from ``data.json`` (a SHA-256 of the train split's frame ids, each frame's label and
-calibration files and point-file size, and the GT database's index; not of the folder's location, so a copy of the
-data on another machine resumes) — and reproduces the uninterrupted run exactly for a fixed seed: a sample's
+or validate, a model (``--preset``, ``--set``) that differs from ``config.json``, and data that differ from
+``data.json`` (a SHA-256 of the train split's frame ids, each frame's label and calibration files and point-file
+size, and the GT database's index; not of the folder's location, so a copy of the data on another machine resumes) —
+and reproduces the uninterrupted run exactly for a fixed seed: a sample's
 augmentation is seeded by (seed, epoch, index), the epoch order by (seed, epoch), and the RNGs of dropout and RoI
 sampling are restored.
 
@@ -64,7 +65,7 @@ from detector.cli import (
     parse,
     run_guarded,
 )
-from detector.config import DetectorConfig, apply_overrides, preset
+from detector.config import ConfigError, DetectorConfig, apply_overrides, preset
 from detector.data.io import DataError, atomic_write
 from detector.model import PopRcnn
 from detector.progress import progress as progress_bar
@@ -270,6 +271,7 @@ def train(
         _check_resume_config(out, tc)
         _check_resume_data(out, data_record)
         state = _load_state(state_path)
+        _check_resume_model(out, cfg)
         loaded = load_checkpoint(out / "last.safetensors", config=cfg)
         model.load_state_dict(loaded.state_dict())
         start = _restore_state(state_path, state, opt, sched, gen, dist)
@@ -483,6 +485,49 @@ def _check_resume_config(out: Path, tc: TrainConfig) -> None:
                 f"{out}: --resume with {key}={json.dumps(now[key])}, but the run was started with "
                 f"{key}={json.dumps(stored[key])} (pass the same options, or start a new run folder)"
             )
+
+
+def _first_difference(a: object, b: object, path: str = "") -> tuple[str, object, object] | None:
+    """The first dotted key (in ``a``'s order) where two JSON-like values differ: ``(key, a's, b's)``, or None."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in [*a, *(k for k in b if k not in a)]:
+            if k not in a or k not in b:
+                return f"{path}{k}", a.get(k), b.get(k)
+            diff = _first_difference(a[k], b[k], f"{path}{k}.")
+            if diff is not None:
+                return diff
+        return None
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            diff = _first_difference(x, y, f"{path}{i}.")
+            if diff is not None:
+                return diff
+        return None
+    return None if a == b else (path.rstrip("."), a, b)
+
+
+def _check_resume_model(out: Path, cfg: DetectorConfig) -> None:
+    """A resumed run must train the model it started (``config.json``): refuse another preset or ``--set``. Fields
+    added to the config since the run started take their defaults, as loading its checkpoints does."""
+    path = out / "config.json"
+    if not path.is_file():
+        raise UsageError(f"{out}: nothing to resume (no config.json)")
+    try:
+        data = json.loads(path.read_text())
+        if not isinstance(data, dict):
+            raise ConfigError("not a JSON object")
+        stored = DetectorConfig.from_dict(data)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, ConfigError) as e:
+        raise DataError(
+            f"{path}: not a model config of detector.train ({e}); restore it or start a new run folder"
+        ) from None
+    diff = _first_difference(json.loads(stored.to_json()), json.loads(cfg.to_json()))
+    if diff is not None:
+        key, was, now = diff
+        raise UsageError(
+            f"{out}: --resume with {key}={json.dumps(now)}, but the run was started with {key}={json.dumps(was)} "
+            "(pass the same --preset and --set, or start a new run folder)"
+        )
 
 
 def _data_record(dataset: TrainDataset, db_path: Path | None) -> dict[str, object]:
