@@ -209,6 +209,12 @@ class RoiPoolConfig:
     bev_map: Literal["rpn_features", "height_compression"] = "rpn_features"
     """Which BEV map the BEV level samples: the BEV backbone output fed to the RPN (the paper's F_BEV "from the 2D RPN")
     or the height-compressed 3D features (PV-RCNN's choice)."""
+    bev_grad: bool = True
+    """Let the refinement losses' gradients reach the BEV map through the BEV level (the paper is silent). Off, the
+    level samples a detached map: only the RPN's losses shape it. The refinement's heading targets are flip-invariant,
+    so its gradients do not keep the direction in the map, and the RPN's direction bin is what a detection keeps.
+    Measured (``benchmarks/heading_probe.py``, ``pop_rcnn_v_lite`` at iteration 2000 of the demo schedule, same data
+    and seed): pedestrian direction bins wrong at positive anchors 34.0 % off vs 44.8 % on."""
 
     @property
     def sources(self) -> tuple[str, ...]:

@@ -236,6 +236,8 @@ class RoiGridPyramidPool(nn.Module):
     def forward(self, rois: Tensor, roi_batch_index: Tensor, sparse: SparseLevels, bev: BevFeatures) -> GridPyramid:
         """Pool (R, 7) RoIs of frames ``roi_batch_index`` (R,)."""
         bev_map = bev.features if self.cfg.bev_map == "rpn_features" else bev.spatial
+        if not self.cfg.bev_grad:
+            bev_map = bev_map.detach()
         levels = []
         cache: dict[int, tuple[Tensor, Tensor]] = {}
         for mods, sources, n in zip(self.poolers, self.level_sources, self.grids, strict=True):

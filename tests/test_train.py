@@ -282,6 +282,33 @@ def test_every_preset_trains_two_steps(name: str) -> None:
     assert res["missing"] == [], res["missing"][:5]
 
 
+@pytest.mark.parametrize("bev_map", ["rpn_features", "height_compression"])
+def test_bev_grad_off_keeps_the_refinement_losses_out_of_the_bev_map(bev_map: str) -> None:
+    base = preset("pop_rcnn_v_lite")
+    base = replace(
+        base,
+        rpn=replace(base.rpn, nms_train=NmsConfig(512, 16, 0.8)),
+        head=replace(base.head, rois_per_image=8, add_gt_as_proposals=True),
+    )
+    pts, boxes = synthetic_scene()
+    batch = PointBatch.collate([pts])
+    gt = GroundTruth((boxes,), (torch.ones(len(boxes), dtype=torch.long),))
+    got = {}
+    for grad in (True, False):
+        cfg = replace(base, pool=replace(base.pool, bev_map=bev_map, bev_grad=grad))
+        torch.manual_seed(0)
+        model = PopRcnn(cfg).train()
+        out = model(batch, targets=gt, generator=torch.Generator().manual_seed(0))
+        rcnn = sum(v for k, v in out.losses.items() if k.startswith("rcnn"))
+        rcnn.backward()  # the refinement losses alone
+        source = model.bev if bev_map == "rpn_features" else model.backbone.conv_out  # only the BEV level reads it
+        reached = [p.grad is not None and bool(torch.any(p.grad != 0)) for p in source.parameters()]
+        got[grad] = (out.losses, any(reached))
+    assert got[True][1] and not got[False][1]  # the map's producer is trained by the RoI head only when on
+    # the forward (and every loss) is the same either way
+    assert all(torch.equal(got[True][0][k], got[False][0][k]) for k in got[True][0])
+
+
 # ------------------------------------------------------------------------------------------------ the loop
 
 
